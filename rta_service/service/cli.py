@@ -1,0 +1,147 @@
+"""``rta-service serve`` and ``rta-service router``.
+
+Options given on the command line override the config file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from rta_service.service.config import DEFAULT_LISTEN, ConfigError, ServiceConfig, check_endpoint, check_service_name
+
+
+def _install_signals(stop: threading.Event) -> None:
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def _endpoints(key: str, eps: list[str] | None) -> list[str] | None:
+    if eps is None:
+        return None
+    out = []
+    for e in eps:
+        for part in e.split(","):
+            if part.strip():
+                out.append(check_endpoint(key, part.strip()))
+    return out
+
+
+def build_config(args) -> ServiceConfig:
+    from rta_service.service import config as C
+
+    cfg = C.load(args.config) if args.config else ServiceConfig()
+    if args.scenario:
+        cfg.scenario = args.scenario
+    if cfg.scenario is None:
+        raise ConfigError("scenario", "no scenario: give --scenario or [scenario] name/factory in the config")
+    if args.name:
+        cfg.name = check_service_name("--name", args.name)
+    if args.filter_kind:
+        cfg.filter_kind = args.filter_kind
+    if args.agents:
+        cfg.agents = [a for a in args.agents.split(",") if a]
+    if args.deadline is not None:
+        if not args.deadline > 0:
+            raise ConfigError("--deadline", "must be > 0")
+        cfg.deadline = args.deadline
+    if args.mode:
+        cfg.zenoh.mode = args.mode
+    listen = _endpoints("--listen", args.listen)
+    if listen is not None:
+        cfg.zenoh.listen = listen
+    connect = _endpoints("--connect", args.connect)
+    if connect is not None:
+        cfg.zenoh.connect = connect
+    if args.no_listen:
+        cfg.zenoh.listen = []
+    if args.no_warmup:
+        cfg.warmup = False
+    if args.watchdog_period is not None:
+        cfg.watchdog_period = args.watchdog_period
+    return cfg
+
+
+def cmd_serve(args) -> int:
+    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.WARNING), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stop = threading.Event()
+    _install_signals(stop)
+    try:
+        cfg = build_config(args)
+        from rta_service.service.scenario import ScenarioError, load_scenario
+
+        try:
+            scenario = load_scenario(cfg.scenario, cfg.scenario_options)
+        except ScenarioError as exc:
+            raise ConfigError("scenario", str(exc)) from None
+        from rta_service.service.server import RTAServer, serve_forever
+
+        try:
+            server = RTAServer(scenario, cfg)
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise ConfigError("filter", f"cannot build the filters: {exc}") from None
+    except ConfigError as exc:
+        print(f"rta-service serve: {exc}", file=sys.stderr)
+        return 2
+    if cfg.zenoh.mode == "peer" and not cfg.zenoh.listen and not cfg.zenoh.connect:
+        print("rta-service serve: warning: peer mode with neither listen nor connect endpoints", file=sys.stderr)
+    try:
+        serve_forever(server, stop)
+    except Exception as exc:  # noqa: BLE001
+        print(f"rta-service serve: {type(exc).__name__}: {exc}", file=sys.stderr)
+        server.stop()
+        return 1
+    return 0
+
+
+def cmd_router(args) -> int:
+    from rta_service.service.router import DEFAULT_ROUTER_LISTEN, run_router
+
+    stop = threading.Event()
+    _install_signals(stop)
+    try:
+        listen = _endpoints("--listen", args.listen) or [DEFAULT_ROUTER_LISTEN]
+        connect = _endpoints("--connect", args.connect) or []
+    except ConfigError as exc:
+        print(f"rta-service router: {exc}", file=sys.stderr)
+        return 2
+    try:
+        run_router(listen, connect, stop)
+    except Exception as exc:  # noqa: BLE001
+        print(f"rta-service router: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="serve RTA filters over Zenoh",
+                              description="Serve one safety filter per agent of a scenario over Zenoh (protocol: docs/protocol.md).")
+    p.add_argument("--scenario", help="zoo scenario name, or 'package.module:function' returning a scenario")
+    p.add_argument("--config", help="TOML config file (see rta_service/service/config.py)")
+    p.add_argument("--name", help="service name, the <svc> in rta/<svc>/... (default rta)")
+    p.add_argument("--filter-kind", dest="filter_kind", help="filter kind passed to Scenario.make_filter (default explicit_asif)")
+    p.add_argument("--agents", help="comma-separated subset of the scenario's agents to serve")
+    p.add_argument("--deadline", type=float, help="state deadline in seconds for the streaming watchdog (all agents)")
+    p.add_argument("--watchdog-period", dest="watchdog_period", type=float, help="watchdog check period in seconds")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help=f"Zenoh listen endpoint (repeatable or comma-separated; default {DEFAULT_LISTEN})")
+    p.add_argument("--no-listen", dest="no_listen", action="store_true", help="listen on nothing (connect only)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh peer/router endpoint to connect to (repeatable)")
+    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (default peer; client needs --connect to a router)")
+    p.add_argument("--no-warmup", dest="no_warmup", action="store_true", help="skip compiling the filters at start-up")
+    p.add_argument("--log-level", dest="log_level", default="warning")
+    p.set_defaults(func=cmd_serve)
+
+    r = subparsers.add_parser("router", help="run a Zenoh router in this Python process")
+    r.add_argument("--listen", action="append", metavar="ENDPOINT", help="listen endpoint (repeatable; default tcp/127.0.0.1:7446)")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers to connect to (repeatable)")
+    r.set_defaults(func=cmd_router)

@@ -1,0 +1,253 @@
+"""Service configuration: a TOML file (stdlib ``tomllib``) plus CLI overrides.
+
+Every key is checked at start-up; an error names the offending key, e.g.
+``config error at 'agents.deadlines.deputy9': unknown agent``. Example::
+
+    [service]
+    name = "rta"                 # key prefix rta/<name>/...
+    warmup = true
+    watchdog_period = 0.01       # s; how often stale agents are checked
+
+    [scenario]
+    name = "inspection"          # a zoo name, or
+    # factory = "mypkg.mod:make" # a module:function returning a scenario
+    options = { n_deputies = 5 }
+
+    [filter]
+    kind = "explicit_asif"
+    options = {}
+
+    [agents]
+    names = ["deputy1", "deputy2"]   # default: all of the scenario's agents
+    deadline = 0.5                   # s, default state deadline (watchdog)
+    deadlines = { deputy1 = 0.2 }    # per agent
+
+    [fail_safe]
+    kind = "scenario"            # "scenario" (Scenario.fail_safe) or "zero"
+
+    [zenoh]
+    mode = "peer"                # "peer" or "client"
+    listen = ["tcp/127.0.0.1:7447"]
+    connect = []
+    multicast_scouting = false
+    connect_timeout_ms = -1      # client mode: wait for a router (-1 = forever)
+    # extra = { "transport/unicast/lowlatency" = false }   # raw json5 keys
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from typing import Any
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+class ConfigError(ValueError):
+    def __init__(self, key: str, message: str):
+        super().__init__(f"config error at {key!r}: {message}")
+        self.key = key
+
+
+@dataclass
+class ZenohSettings:
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=lambda: [DEFAULT_LISTEN])
+    connect: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False
+    connect_timeout_ms: int = -1
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class ServiceConfig:
+    name: str = "rta"
+    scenario: str | None = None  # zoo name or module:function
+    scenario_options: dict[str, Any] = field(default_factory=dict)
+    filter_kind: str = "explicit_asif"
+    filter_options: dict[str, Any] = field(default_factory=dict)
+    agents: list[str] | None = None  # None: all of the scenario's
+    deadline: float = 0.5
+    deadlines: dict[str, float] = field(default_factory=dict)
+    fail_safe: str = "scenario"
+    warmup: bool = True
+    watchdog_period: float = 0.01
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+
+    def deadline_for(self, agent: str) -> float:
+        return float(self.deadlines.get(agent, self.deadline))
+
+
+_SECTIONS = {
+    "service": {"name", "warmup", "watchdog_period"},
+    "scenario": {"name", "factory", "options"},
+    "filter": {"kind", "options"},
+    "agents": {"names", "deadline", "deadlines"},
+    "fail_safe": {"kind"},
+    "zenoh": {"mode", "listen", "connect", "multicast_scouting", "connect_timeout_ms", "extra"},
+}
+
+
+def _str(key, v) -> str:
+    if not isinstance(v, str) or not v:
+        raise ConfigError(key, f"must be a non-empty string, got {v!r}")
+    return v
+
+
+def _pos(key, v) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise ConfigError(key, f"must be a positive number, got {v!r}")
+    return float(v)
+
+
+def _strlist(key, v) -> list[str]:
+    if not isinstance(v, list) or not all(isinstance(e, str) and e for e in v):
+        raise ConfigError(key, f"must be a list of strings, got {v!r}")
+    return list(v)
+
+
+def _table(key, v) -> dict:
+    if not isinstance(v, dict):
+        raise ConfigError(key, f"must be a table, got {v!r}")
+    return dict(v)
+
+
+def check_service_name(key: str, name: str) -> str:
+    _str(key, name)
+    if any(c in name for c in "/*$?#") or name.strip() != name:
+        raise ConfigError(key, f"must be a single key-expression chunk (no '/', '*', '$', '?', '#'), got {name!r}")
+    return name
+
+
+def check_endpoint(key: str, ep: str) -> str:
+    if "/" not in ep or ep.split("/", 1)[0] not in ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws"):
+        raise ConfigError(key, f"not a Zenoh endpoint like 'tcp/127.0.0.1:7447': {ep!r}")
+    return ep
+
+
+def from_dict(data: dict[str, Any], base: ServiceConfig | None = None) -> ServiceConfig:
+    """Build a config from a parsed TOML document; raises ConfigError."""
+    cfg = base or ServiceConfig()
+    for section, body in data.items():
+        if section not in _SECTIONS:
+            raise ConfigError(section, f"unknown section (known: {', '.join(sorted(_SECTIONS))})")
+        body = _table(section, body)
+        for k in body:
+            if k not in _SECTIONS[section]:
+                raise ConfigError(f"{section}.{k}", f"unknown key (known: {', '.join(sorted(_SECTIONS[section]))})")
+    s = data.get("service", {})
+    if "name" in s:
+        cfg.name = check_service_name("service.name", s["name"])
+    if "warmup" in s:
+        if not isinstance(s["warmup"], bool):
+            raise ConfigError("service.warmup", "must be true or false")
+        cfg.warmup = s["warmup"]
+    if "watchdog_period" in s:
+        cfg.watchdog_period = _pos("service.watchdog_period", s["watchdog_period"])
+    sc = data.get("scenario", {})
+    if "name" in sc and "factory" in sc:
+        raise ConfigError("scenario.factory", "give either scenario.name or scenario.factory, not both")
+    if "name" in sc:
+        cfg.scenario = _str("scenario.name", sc["name"])
+    if "factory" in sc:
+        f = _str("scenario.factory", sc["factory"])
+        if ":" not in f:
+            raise ConfigError("scenario.factory", f"must be 'package.module:function', got {f!r}")
+        cfg.scenario = f
+    if "options" in sc:
+        cfg.scenario_options = _table("scenario.options", sc["options"])
+    fl = data.get("filter", {})
+    if "kind" in fl:
+        cfg.filter_kind = _str("filter.kind", fl["kind"])
+    if "options" in fl:
+        cfg.filter_options = _table("filter.options", fl["options"])
+    ag = data.get("agents", {})
+    if "names" in ag:
+        cfg.agents = _strlist("agents.names", ag["names"])
+        if not cfg.agents:
+            raise ConfigError("agents.names", "must name at least one agent")
+        if len(set(cfg.agents)) != len(cfg.agents):
+            raise ConfigError("agents.names", "names an agent twice")
+    if "deadline" in ag:
+        cfg.deadline = _pos("agents.deadline", ag["deadline"])
+    if "deadlines" in ag:
+        for a, v in _table("agents.deadlines", ag["deadlines"]).items():
+            cfg.deadlines[a] = _pos(f"agents.deadlines.{a}", v)
+    fs = data.get("fail_safe", {})
+    if "kind" in fs:
+        if fs["kind"] not in ("scenario", "zero"):
+            raise ConfigError("fail_safe.kind", f"must be 'scenario' or 'zero', got {fs['kind']!r}")
+        cfg.fail_safe = fs["kind"]
+    z = data.get("zenoh", {})
+    if "mode" in z:
+        if z["mode"] not in ("peer", "client"):
+            raise ConfigError("zenoh.mode", f"must be 'peer' or 'client', got {z['mode']!r}")
+        cfg.zenoh.mode = z["mode"]
+    for k in ("listen", "connect"):
+        if k in z:
+            eps = _strlist(f"zenoh.{k}", z[k])
+            for i, ep in enumerate(eps):
+                check_endpoint(f"zenoh.{k}[{i}]", ep)
+            setattr(cfg.zenoh, k, eps)
+    if "multicast_scouting" in z:
+        if not isinstance(z["multicast_scouting"], bool):
+            raise ConfigError("zenoh.multicast_scouting", "must be true or false")
+        cfg.zenoh.multicast_scouting = z["multicast_scouting"]
+    if "connect_timeout_ms" in z:
+        v = z["connect_timeout_ms"]
+        if type(v) is not int or (v < 0 and v != -1):
+            raise ConfigError("zenoh.connect_timeout_ms", f"must be an integer >= 0 or -1, got {v!r}")
+        cfg.zenoh.connect_timeout_ms = v
+    if "extra" in z:
+        cfg.zenoh.extra = _table("zenoh.extra", z["extra"])
+    return cfg
+
+
+def load(path: str, base: ServiceConfig | None = None) -> ServiceConfig:
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError("--config", f"no such file {path!r}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("--config", f"{path}: invalid TOML: {exc}") from None
+    return from_dict(data, base)
+
+
+def check_against_scenario(cfg: ServiceConfig, scenario) -> list[str]:
+    """Resolve the agent list against the scenario; raises ConfigError."""
+    known = list(scenario.agents)
+    agents = list(cfg.agents) if cfg.agents is not None else known
+    for i, a in enumerate(agents):
+        if a not in known:
+            raise ConfigError(f"agents.names[{i}]", f"unknown agent {a!r} (scenario {scenario.name!r} has {', '.join(known)})")
+    for a in cfg.deadlines:
+        if a not in agents:
+            raise ConfigError(f"agents.deadlines.{a}", f"unknown agent {a!r}")
+    return agents
+
+
+def zenoh_config(z: ZenohSettings, mode: str | None = None):
+    """A ``zenoh.Config`` from the settings (imported lazily)."""
+    import json
+
+    import zenoh
+
+    c = zenoh.Config()
+    m = mode or z.mode
+    c.insert_json5("mode", json.dumps(m))
+    c.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
+    if z.listen and m != "client":
+        c.insert_json5("listen/endpoints", json.dumps(list(z.listen)))
+    if z.connect:
+        c.insert_json5("connect/endpoints", json.dumps(list(z.connect)))
+    if m == "client":
+        c.insert_json5("connect/timeout_ms", json.dumps(int(z.connect_timeout_ms)))
+        c.insert_json5("connect/exit_on_failure", "false")
+    for k, v in z.extra.items():
+        try:
+            c.insert_json5(k, json.dumps(v))
+        except Exception as exc:  # noqa: BLE001
+            raise ConfigError(f"zenoh.extra.{k}", str(exc)) from None
+    return c

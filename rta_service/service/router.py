@@ -1,0 +1,37 @@
+"""A Zenoh router in a Python process (``rta-service router``).
+
+No ``zenohd`` binary is needed: a session opened with ``mode: "router"``
+routes for the clients and peers that connect to it.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7446"
+
+
+def router_config(listen: list[str], connect: list[str] | None = None, multicast_scouting: bool = False):
+    import zenoh
+
+    c = zenoh.Config()
+    c.insert_json5("mode", '"router"')
+    c.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return c
+
+
+def run_router(listen: list[str], connect: list[str], stop_event: threading.Event, multicast_scouting: bool = False) -> None:
+    import zenoh
+
+    session = zenoh.open(router_config(listen, connect, multicast_scouting))
+    try:
+        print("READY " + json.dumps({"router": str(session.zid()), "listen": listen, "connect": connect}), flush=True)
+        while not stop_event.wait(0.2):
+            pass
+    finally:
+        session.close()
+        print("STOPPED", flush=True)
