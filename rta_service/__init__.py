@@ -1,0 +1,58 @@
+"""rta-service: run-time assurance safety filters in JAX, served over Eclipse Zenoh.
+
+Import this package before creating JAX arrays: it enables float64.
+"""
+
+import rta_service._x64  # noqa: F401  (float64 before anything else)
+from rta_service import status
+from rta_service.backup import BackupController
+from rta_service.constraints import Constraint, InequalityRow, PolynomialAlpha
+from rta_service.filters import (
+    Cascade,
+    ExplicitASIF,
+    ExplicitSimplex,
+    FilterInfo,
+    FilterResult,
+    FilterState,
+    ImplicitASIF,
+    ImplicitSimplex,
+    InvalidInputError,
+    RTAFilter,
+)
+from rta_service.propagators import (
+    CallbackPropagator,
+    ExactLinearPropagator,
+    ExternalPropagator,
+    Propagator,
+    RK4Propagator,
+    Trajectory,
+)
+from rta_service.system import ControlAffineSystem, LinearSystem
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BackupController",
+    "Cascade",
+    "Constraint",
+    "ControlAffineSystem",
+    "ExplicitASIF",
+    "ExplicitSimplex",
+    "FilterInfo",
+    "FilterResult",
+    "FilterState",
+    "ImplicitASIF",
+    "ImplicitSimplex",
+    "CallbackPropagator",
+    "ExactLinearPropagator",
+    "ExternalPropagator",
+    "RK4Propagator",
+    "InequalityRow",
+    "InvalidInputError",
+    "LinearSystem",
+    "PolynomialAlpha",
+    "Propagator",
+    "RTAFilter",
+    "Trajectory",
+    "status",
+]

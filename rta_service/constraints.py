@@ -1,0 +1,216 @@
+"""Safety constraints ``h(x, p) ≥ 0``, strengthening functions, HOCBF chains and direct QP rows."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import rta_service._x64  # noqa: F401
+
+ScalarFn = Callable[[jax.Array, Any], jax.Array]
+
+
+@dataclass(frozen=True)
+class PolynomialAlpha:
+    """The strengthening function ``α(h) = c1·h + c3·h³`` (class-K for c1, c3 ≥ 0)."""
+
+    c1: float
+    c3: float = 0.0
+
+    def __post_init__(self):
+        if self.c1 < 0 or self.c3 < 0 or (self.c1 == 0 and self.c3 == 0):
+            raise ValueError(f"PolynomialAlpha needs c1, c3 >= 0, not both zero (got c1={self.c1}, c3={self.c3})")
+
+    def __call__(self, h):
+        return self.c1 * h + self.c3 * h**3
+
+
+def as_alpha(alpha, what: str) -> Callable[[jax.Array], jax.Array]:
+    """Accept a callable, a ``PolynomialAlpha``, a number (linear gain) or a ``(c1, c3)`` pair."""
+    if isinstance(alpha, (int, float)):
+        alpha = PolynomialAlpha(float(alpha))
+    elif isinstance(alpha, tuple) and len(alpha) == 2:
+        alpha = PolynomialAlpha(float(alpha[0]), float(alpha[1]))
+    if not callable(alpha):
+        raise TypeError(f"{what}: a strengthening function must be callable, a number or (c1, c3); got {alpha!r}")
+    _check_class_k(alpha, what)
+    return alpha
+
+
+def _check_class_k(alpha, what: str) -> None:
+    """Fail early on strengthening functions that are not zero at zero or not monotone."""
+    grid = np.concatenate([-np.logspace(-3, 2, 12)[::-1], [0.0], np.logspace(-3, 2, 12)])
+    try:
+        vals = np.asarray(jax.vmap(alpha)(jnp.asarray(grid)), dtype=np.float64)
+    except Exception as exc:  # noqa: BLE001
+        raise TypeError(f"{what}: the strengthening function must accept a JAX scalar ({exc})") from exc
+    if vals.shape != grid.shape:
+        raise ValueError(f"{what}: the strengthening function must map a scalar to a scalar")
+    if abs(vals[12]) > 1e-12:
+        raise ValueError(f"{what}: a strengthening function must satisfy α(0) = 0, got α(0) = {vals[12]}")
+    finite = np.isfinite(vals)
+    if np.any(np.diff(vals[finite]) < -1e-12):
+        raise ValueError(f"{what}: a strengthening function must be non-decreasing")
+
+
+@dataclass(frozen=True, eq=False)
+class Constraint:
+    """A safety constraint, satisfied when ``h(x, p) ≥ 0``.
+
+    Args:
+        name: unique label, used in reports and to enable/disable it.
+        h: the barrier function ``h(x, p) -> scalar`` (pure JAX). For
+            explicit methods it should describe a control-invariant set; the
+            implicit methods evaluate it along backup trajectories.
+        alpha: strengthening function for the barrier row
+            ``∇h·(f + g u) + α(h) ≥ 0``: a callable, ``PolynomialAlpha``, a
+            number (linear gain) or ``(c1, c3)``.
+        phi: monitoring function φ (the allowable set, for reports and
+            plots). Defaults to ``h``.
+        recovery_alpha: strengthening used when the constraint value is
+            negative (outside the safe set), e.g. a steeper linear gain to
+            drive the state back. Defaults to ``alpha``.
+        relative_degree: ``r > 1`` builds a high-order CBF chain
+            ``ψ0 = h``, ``ψk = ∇ψk-1·f + αk(ψk-1)`` by autodiff; the QP row is
+            built from ``ψr-1``.
+        alphas: one strengthening function per order ``1..r`` for HOCBFs
+            (defaults to ``alpha`` for every order).
+        slack_weight: makes the constraint soft: a slack ``s ≥ 0`` is added
+            to its row with cost ``slack_weight·s²``. Larger weights mean
+            higher priority. ``None`` (default) means hard.
+        enabled: initial enable state; filters can switch it at run time.
+    """
+
+    name: str
+    h: ScalarFn
+    alpha: Any = 1.0
+    phi: ScalarFn | None = None
+    recovery_alpha: Any = None
+    relative_degree: int = 1
+    alphas: Sequence[Any] | None = None
+    slack_weight: float | None = None
+    enabled: bool = True
+    _chain: tuple = field(init=False, repr=False)
+    _recovery: Callable = field(init=False, repr=False)
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError("a Constraint needs a non-empty string name")
+        if not callable(self.h):
+            raise TypeError(f"constraint {self.name!r}: h must be callable h(x, p) -> scalar")
+        r = int(self.relative_degree)
+        if r < 1:
+            raise ValueError(f"constraint {self.name!r}: relative_degree must be >= 1, got {r}")
+        if self.alphas is not None:
+            if len(self.alphas) != r:
+                raise ValueError(
+                    f"constraint {self.name!r}: relative_degree={r} needs {r} strengthening functions in alphas, got {len(self.alphas)}"
+                )
+            chain = tuple(as_alpha(a, f"constraint {self.name!r} alphas[{k}]") for k, a in enumerate(self.alphas))
+        else:
+            a = as_alpha(self.alpha, f"constraint {self.name!r} alpha")
+            chain = (a,) * r
+        if self.slack_weight is not None and not self.slack_weight > 0:
+            raise ValueError(f"constraint {self.name!r}: slack_weight must be > 0, got {self.slack_weight}")
+        object.__setattr__(self, "_chain", chain)
+        rec = chain[-1] if self.recovery_alpha is None else as_alpha(self.recovery_alpha, f"constraint {self.name!r} recovery_alpha")
+        object.__setattr__(self, "_recovery", rec)
+
+    @property
+    def soft(self) -> bool:
+        return self.slack_weight is not None
+
+    # -- evaluation (pure JAX) ----------------------------------------------
+    def value(self, x, p):
+        return jnp.asarray(self.h(x, p), jnp.float64)
+
+    def monitor(self, x, p):
+        fn = self.phi if self.phi is not None else self.h
+        return jnp.asarray(fn(x, p), jnp.float64)
+
+    def psi(self, system, p) -> ScalarFn:
+        """``ψr-1(x)`` of the HOCBF chain (``h`` itself for relative degree 1)."""
+        psi = lambda x: self.value(x, p)  # noqa: E731
+        for k in range(self.relative_degree - 1):
+            psi = _next_psi(psi, self._chain[k], system, p)
+        return psi
+
+    def strengthen(self, psi_value):
+        """The final-order strengthening, switching to the recovery function when ψ < 0."""
+        return jnp.where(psi_value >= 0, self._chain[-1](psi_value), self._recovery(psi_value))
+
+    def barrier_row(self, system, x, p):
+        """Row ``(a, b)`` of the barrier condition ``a·u ≥ b`` at ``x``.
+
+        ``a = ∇ψ·g(x)``, ``b = −(∇ψ·f(x) + α(ψ))`` with ``ψ = ψr-1``.
+        """
+        psi_val, grad = jax.value_and_grad(self.psi(system, p))(x)
+        a = grad @ system.g(x, p)
+        b = -(grad @ system.f(x, p) + self.strengthen(psi_val))
+        return a, b
+
+    # -- checks ----------------------------------------------------------
+    def check_relative_degree(self, system, p, probes) -> None:
+        """Raise when the declared relative degree is wrong at the probe states.
+
+        For ``k < r−1`` the chain needs ``L_g ψk = 0``; if ``L_g ψk ≠ 0`` the
+        control enters earlier than declared and the HOCBF would ignore it.
+        """
+        r = self.relative_degree
+        if r == 1:
+            return
+        psis = [lambda x: self.value(x, p)]
+        for k in range(r - 1):
+            psis.append(_next_psi(psis[-1], self._chain[k], system, p))
+        for x in probes:
+            x = jnp.asarray(x, jnp.float64)
+            g = system.g(x, p)
+            for k in range(r - 1):
+                lg = np.asarray(jax.grad(psis[k])(x) @ g)
+                if not np.all(np.isfinite(lg)):
+                    continue
+                scale = 1.0 + float(np.max(np.abs(np.asarray(g))))
+                if np.max(np.abs(lg)) > 1e-9 * scale:
+                    raise ValueError(
+                        f"constraint {self.name!r}: declared relative_degree={r}, but L_g ψ{k} = {lg} ≠ 0 at probe "
+                        f"state {np.asarray(x)}; the control already enters at order {k + 1}. "
+                        f"Use relative_degree={k + 1}."
+                    )
+
+
+def _next_psi(psi, alpha, system, p):
+    def nxt(x):
+        val, grad = jax.value_and_grad(psi)(x)
+        return grad @ system.f(x, p) + alpha(val)
+
+    return nxt
+
+
+@dataclass(frozen=True, eq=False)
+class InequalityRow:
+    """A direct QP row ``a(x, p)·u ≥ b(x, p)`` (e.g. a thrust cone or a rate limit).
+
+    Args:
+        name: label used in reports.
+        a: ``a(x, p) -> (m,)``.
+        b: ``b(x, p) -> scalar``.
+    """
+
+    name: str
+    a: Callable[[jax.Array, Any], jax.Array]
+    b: Callable[[jax.Array, Any], jax.Array]
+
+    def row(self, x, p):
+        return jnp.asarray(self.a(x, p), jnp.float64), jnp.asarray(self.b(x, p), jnp.float64)
+
+
+def unique_names(items, what: str) -> tuple[str, ...]:
+    names = tuple(c.name for c in items)
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"{what} names must be unique; duplicated: {dup}")
+    return names

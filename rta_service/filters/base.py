@@ -1,0 +1,378 @@
+"""What every filter shares: the decision record, the fail-safe rule and the numpy-facing interface.
+
+A filter is two things:
+
+1. a pure functional core, ``init(...) -> state`` and
+   ``step(state, x, u_des, dt, p) -> (u, state, info)``, which jits, vmaps
+   over agents and scans over time;
+2. the paper's standard RTA interface, ``rta.filter(x, u_des, dt) ->
+   FilterResult``, numpy in and out, holding the filter state between calls.
+
+Subclasses implement ``_labels`` (constraint names), ``_row_labels`` (names
+of the QP rows reported in ``active``), ``init`` and ``step``; this module
+does the rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import rta_service._x64  # noqa: F401
+from rta_service import status as S
+
+# Which action a decision used.
+MODE_PRIMARY = 0  # the desired command (possibly clipped to the bounds)
+MODE_QP = 1  # the QP's minimally modified command
+MODE_BACKUP = 2  # the backup controller
+MODE_FAIL_SAFE = 3  # the configured fail-safe action
+MODE_NAMES = {MODE_PRIMARY: "primary", MODE_QP: "qp", MODE_BACKUP: "backup", MODE_FAIL_SAFE: "fail_safe"}
+
+# Where a backup trajectory came from.
+SOURCE_NONE = 0  # the filter uses no trajectory
+SOURCE_JAX = 1  # the JAX propagator
+SOURCE_EXTERNAL = 2  # an external simulator (FMU, ...)
+SOURCE_MODEL_FALLBACK = 3  # the external simulator failed; the JAX model was used for this call
+SOURCE_NAMES = {SOURCE_NONE: None, SOURCE_JAX: "jax", SOURCE_EXTERNAL: "external", SOURCE_MODEL_FALLBACK: "model_fallback"}
+
+INTERVENTION_EPS = 1e-6
+
+
+class InvalidInputError(ValueError):
+    """Raised by ``rta.filter`` for a state or command of the wrong shape, or containing NaN/inf.
+
+    The functional ``step`` reports the same condition as status
+    ``"invalid_input"`` and returns the fail-safe action instead.
+    """
+
+
+class FilterInfo(NamedTuple):
+    """The decision record of a functional ``step`` (a pytree of arrays).
+
+    Attributes:
+        intervening: ``‖u − u_des‖ > ε``.
+        active: bool per reported QP row (see ``row_labels``).
+        h: each constraint's value h at ``x``.
+        phi: each constraint's monitoring value φ at ``x``.
+        status: a code from :mod:`rta_service.status`.
+        fallback: the backup or fail-safe action replaced a failed decision.
+        mode: which action was used (``MODE_*``).
+        points: per reported row, the backup-trajectory point it was built
+            at (implicit filters), or -1.
+        source: for trajectory filters, where the backup trajectory came
+            from (``SOURCE_*``); ``SOURCE_NONE`` otherwise.
+    """
+
+    intervening: jax.Array
+    active: jax.Array
+    h: jax.Array
+    phi: jax.Array
+    status: jax.Array
+    fallback: jax.Array
+    mode: jax.Array
+    points: jax.Array
+    source: jax.Array
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """One decision of ``rta.filter``.
+
+    Attributes:
+        u: the safe action (numpy); always within the control bounds.
+        intervening: whether ``u`` differs from the desired command.
+        active: names of the active constraint rows.
+        values: constraint name -> h at the current state.
+        phi: constraint name -> φ (monitoring value) at the current state.
+        status: ``"ok"`` when the filter's own answer was used; otherwise the
+            reason it could not be (``"infeasible"``, ``"solver_failed"``,
+            ``"nonfinite"``, ``"verify_failed"``, ``"invalid_input"``).
+        fallback: ``None``, or ``"backup"`` / ``"fail_safe"``: the action
+            that replaced a failed decision.
+        mode: ``"primary"``, ``"qp"``, ``"backup"`` or ``"fail_safe"``.
+        trajectory: for implicit filters, where the backup trajectory came
+            from: ``"jax"``, ``"external"``, or ``"model_fallback"`` when an
+            external simulator failed and the JAX model stood in; else ``None``.
+    """
+
+    u: np.ndarray
+    intervening: bool
+    active: tuple[str, ...]
+    values: dict[str, float]
+    phi: dict[str, float]
+    status: str
+    fallback: str | None
+    mode: str
+    trajectory: str | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "u": self.u.tolist(),
+            "intervening": self.intervening,
+            "active": list(self.active),
+            "values": self.values,
+            "phi": self.phi,
+            "status": self.status,
+            "fallback": self.fallback,
+            "mode": self.mode,
+            "trajectory": self.trajectory,
+        }
+
+
+def pack_info(u, info: FilterInfo) -> jax.Array:
+    """One flat float64 vector for the object form: one device-to-host transfer per call."""
+    return jnp.concatenate(
+        [
+            u,
+            jnp.stack([info.intervening, info.status, info.fallback, info.mode, info.source]).astype(jnp.float64),
+            info.active.astype(jnp.float64),
+            info.points.astype(jnp.float64),
+            info.h,
+            info.phi,
+        ]
+    )
+
+
+def all_finite(*arrays) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in arrays]))
+
+
+def fail_safe_action(system, fallback_fn, fail_safe, x, c, p):
+    """The action used when a decision fails: the backup where it gives a finite action, else the fail-safe.
+
+    Returns ``(u, c_next, mode)``; the action is clipped to the bounds.
+    """
+    fs = system.clip(jnp.asarray(fail_safe, jnp.float64))
+    if fallback_fn is None:
+        return fs, c, jnp.int32(MODE_FAIL_SAFE)
+    x_safe = jnp.where(jnp.isfinite(x), x, 0.0)
+    u_b, c_b = fallback_fn(x_safe, c, p)
+    ok = jnp.all(jnp.isfinite(u_b)) & jnp.all(jnp.isfinite(x))
+    u = jnp.where(ok, system.clip(u_b), fs)
+    c_next = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, new, old), c_b, c)
+    return u, c_next, jnp.where(ok, MODE_BACKUP, MODE_FAIL_SAFE).astype(jnp.int32)
+
+
+class Decision(NamedTuple):
+    u: jax.Array
+    c: Any
+    status: jax.Array
+    fallback: jax.Array
+    mode: jax.Array
+    intervening: jax.Array
+
+
+def decide(system, u_des, u_candidate, status, mode_ok, fallback_fn, fail_safe, x, c, p) -> Decision:
+    """Apply the fail-safe rule: use ``u_candidate`` only when ``status == OK``.
+
+    Otherwise the backup action (or the fail-safe) replaces it; the desired
+    command is never passed through unchecked. The action is clipped to the
+    bounds either way.
+    """
+    ok = status == S.OK
+    u_fb, c_fb, mode_fb = fail_safe_action(system, fallback_fn, fail_safe, x, c, p)
+    u = jnp.where(ok, system.clip(u_candidate), u_fb)
+    c_next = jax.tree_util.tree_map(lambda fb, old: jnp.where(ok, old, fb), c_fb, c)
+    diff = jnp.where(jnp.isfinite(u_des), u - u_des, jnp.inf)
+    intervening = jnp.linalg.norm(diff) > INTERVENTION_EPS
+    mode = jnp.where(ok, jnp.where(intervening, mode_ok, MODE_PRIMARY), mode_fb).astype(jnp.int32)
+    return Decision(u, c_next, status.astype(jnp.int32), ~ok, mode, intervening)
+
+
+def default_fail_safe(system) -> np.ndarray:
+    """Zero action projected onto the bounds."""
+    return np.clip(np.zeros(system.m), system.control_lower, system.control_upper)
+
+
+class RTAFilter:
+    """Base class: the numpy-facing RTA interface over a functional core.
+
+    Subclasses set ``self.system``, ``self.params`` and implement ``init``,
+    ``step``, ``constraint_names`` and ``row_labels``.
+    """
+
+    system: Any
+    params: Any
+    state_converter: Callable[[Any], np.ndarray] | None = None
+
+    # -- functional core (subclasses) ------------------------------------
+    def init(self, c0=None):  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def step(self, state, x, u_des, dt, p=None):  # pragma: no cover - interface
+        raise NotImplementedError
+
+    @property
+    def constraint_names(self) -> tuple[str, ...]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    @property
+    def row_labels(self) -> tuple[str, ...]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    # -- object form -----------------------------------------------------
+    def _object_setup(self):
+        self._state = self.init()
+        self._compiled: dict[float, Callable] = {}
+
+    def reset(self, c0=None) -> None:
+        """Forget latches and backup-controller state (a fresh ``init``)."""
+        self._state = self.init(c0)
+
+    @property
+    def state(self):
+        """The functional filter state held between ``filter`` calls."""
+        return self._state
+
+    def _packed_step(self, dt: float):
+        fn = self._compiled.get(dt)
+        if fn is None:
+
+            def packed(state, x, u_des, p):
+                u, state, info = self.step(state, x, u_des, dt, p)
+                return pack_info(u, info), state
+
+            fn = jax.jit(packed)
+            self._compiled[dt] = fn
+        return fn
+
+    def _as_state_vector(self, x) -> np.ndarray:
+        if self.state_converter is not None:
+            x = self.state_converter(x)
+        try:
+            arr = np.asarray(x, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"state must be numeric, got {type(x).__name__}: {exc}") from exc
+        n = self.system.n
+        if arr.shape != (n,):
+            raise InvalidInputError(f"state must have shape ({n},), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise InvalidInputError(f"state contains NaN/inf at indices {np.flatnonzero(~np.isfinite(arr)).tolist()}")
+        return arr
+
+    def _as_control(self, u_des) -> np.ndarray:
+        try:
+            arr = np.asarray(u_des, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"u_des must be numeric: {exc}") from exc
+        m = self.system.m
+        if arr.shape != (m,):
+            raise InvalidInputError(f"u_des must have shape ({m},), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise InvalidInputError(f"u_des contains NaN/inf at indices {np.flatnonzero(~np.isfinite(arr)).tolist()}")
+        return arr
+
+    def filter(self, x, u_des, dt: float, p=None) -> FilterResult:
+        """Return a safe action for state ``x`` and desired command ``u_des``.
+
+        Args:
+            x: the system state (or any object, with ``state_converter``).
+            u_des: the primary controller's command, shape ``(m,)``.
+            dt: the control period in seconds (one compilation per value).
+            p: parameter pytree; defaults to the filter's ``params``.
+
+        Raises:
+            InvalidInputError: wrong shape or NaN/inf in ``x`` or ``u_des``.
+        """
+        xv = self._as_state_vector(x)
+        uv = self._as_control(u_des)
+        try:
+            dt = float(dt)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"dt must be a number, got {dt!r}") from exc
+        if not (np.isfinite(dt) and dt > 0):
+            raise InvalidInputError(f"dt must be positive and finite, got {dt}")
+        flat, self._state = self._run(dt, xv, uv, self.params if p is None else p)
+        return self._unpack(np.asarray(flat))
+
+    def _run(self, dt, x, u_des, p):
+        """One object-form step: ``(packed info, new state)``. Hybrid filters override this."""
+        return self._packed_step(dt)(self._state, x, u_des, p)
+
+    def warmup(self, x, u_des, dt: float) -> None:
+        """Compile for ``dt`` without changing the filter state."""
+        saved = self._state
+        self.filter(x, u_des, dt)
+        self._state = saved
+
+    def _unpack(self, flat: np.ndarray) -> FilterResult:
+        m = self.system.m
+        names = self.constraint_names
+        labels = self.row_labels
+        k, nc = len(labels), len(names)
+        u = flat[:m].copy()
+        intervening, status, fallback, mode, source = flat[m : m + 5]
+        o = m + 5
+        active_mask = flat[o : o + k] > 0.5
+        points = flat[o + k : o + 2 * k].astype(int)
+        h = flat[o + 2 * k : o + 2 * k + nc]
+        phi = flat[o + 2 * k + nc : o + 2 * k + 2 * nc]
+        mode_name = MODE_NAMES[int(mode)]
+        active = tuple(
+            lbl if j < 0 else f"{lbl}@{j}" for lbl, a, j in zip(labels, active_mask, points) if a
+        )
+        return FilterResult(
+            u=u,
+            intervening=bool(intervening > 0.5),
+            active=active,
+            values=dict(zip(names, h.tolist())),
+            phi=dict(zip(names, phi.tolist())),
+            status=S.STATUS_NAMES[int(status)],
+            fallback=mode_name if fallback > 0.5 else None,
+            mode=mode_name,
+            trajectory=SOURCE_NAMES[int(source)],
+        )
+
+    # -- run-time switches -------------------------------------------------
+    def set_enabled(self, name: str, enabled: bool) -> None:
+        """Enable or disable a constraint by name, without recompiling."""
+        names = self.constraint_names
+        if name not in names:
+            raise KeyError(f"unknown constraint {name!r}; known: {list(names)}")
+        self._state = self.with_enabled(self._state, name, enabled)
+
+    def with_enabled(self, state, name: str, enabled: bool):
+        """Functional form of ``set_enabled``: a new state with the constraint switched."""
+        idx = self.constraint_names.index(name)
+        return state._replace(enabled=state.enabled.at[idx].set(bool(enabled)))
+
+
+class FilterState(NamedTuple):
+    """State a filter carries between steps (a pytree).
+
+    Attributes:
+        enabled: bool per constraint; disabled constraints are not enforced.
+        c: the backup controller's state.
+        latch: steps left on the backup (Simplex latching); unused by ASIF.
+    """
+
+    enabled: jax.Array
+    c: Any
+    latch: jax.Array
+
+
+def initial_state(constraints, backup, c0=None) -> FilterState:
+    enabled = jnp.asarray([c.enabled for c in constraints], dtype=bool).reshape(len(constraints))
+    if c0 is None:
+        c0 = backup.initial_state() if backup is not None else ()
+    return FilterState(enabled=enabled, c=c0, latch=jnp.int32(0))
+
+
+def prepare_inputs(system, x, u_des):
+    """Check shapes (statically: an error at trace time) and sanitise NaN/inf.
+
+    Returns ``(x, u_des, finite)`` with non-finite entries replaced by 0 so
+    the numerics stay finite; ``finite`` says whether the inputs were clean.
+    """
+    x = jnp.asarray(x, jnp.float64)
+    u_des = jnp.asarray(u_des, jnp.float64)
+    if x.shape != (system.n,):
+        raise InvalidInputError(f"state must have shape ({system.n},), got {x.shape}")
+    if u_des.shape != (system.m,):
+        raise InvalidInputError(f"u_des must have shape ({system.m},), got {u_des.shape}")
+    finite = all_finite(x, u_des)
+    return jnp.where(jnp.isfinite(x), x, 0.0), jnp.where(jnp.isfinite(u_des), u_des, 0.0), finite

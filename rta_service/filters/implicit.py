@@ -1,0 +1,425 @@
+"""Implicit Simplex and implicit ASIF: the safe set defined online by rolling the backup forward.
+
+Both filters need a backup trajectory ``φ0 … φH`` (``H = backup_window``
+steps of ``backup_dt``). It comes from the propagator: a JAX one keeps the
+whole filter pure and jittable; an external one (an FMU, any host
+simulator) supplies the trajectory on the host and the JAX model supplies
+the sensitivities along it. When the external simulator fails, the JAX model
+stands in for that call and the decision says so (``trajectory``).
+
+Sensitivities ``Sj = ∂φj/∂x0`` come from forward-mode differentiation of the
+model's closed-loop step map, which is the variational equation
+``dS/dt = J S`` integrated by the same integrator with the same step as the
+trajectory (so they match finite differences of the rollout to rounding).
+Stateful backups are differentiated through their floating-point state.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import rta_service._x64  # noqa: F401
+from rta_service import status as S
+from rta_service.backup import BackupController
+from rta_service.constraints import Constraint, InequalityRow, unique_names
+from rta_service.filters.base import (
+    MODE_QP,
+    SOURCE_EXTERNAL,
+    SOURCE_JAX,
+    SOURCE_MODEL_FALLBACK,
+    FilterInfo,
+    RTAFilter,
+    decide,
+    default_fail_safe,
+    initial_state,
+    pack_info,
+    prepare_inputs,
+)
+from rta_service.filters.safety_qp import SlackLayout, solve_safety_qp
+from rta_service.filters.simplex import switch_decision
+from rta_service.propagators import Trajectory
+
+
+def trajectory_sensitivities(step, backup, system, xs, cs, dt, p):
+    """``S`` of shape ``(H+1, n, n)``: ``S[j] = ∂xs[j]/∂xs[0]`` along a given trajectory.
+
+    ``step(x, u, dt, p)`` is the JAX model; the backup's floating-point
+    state is part of the differentiated closed-loop map.
+    """
+    n = xs.shape[1]
+    leaves_all, treedef = jax.tree_util.tree_flatten(cs)
+    is_float = [jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.inexact) for leaf in leaves_all]
+    shapes = [jnp.asarray(leaf).shape[1:] for leaf in leaves_all]
+    sizes = [int(np.prod(s)) for s in shapes]
+
+    def flat_float(leaves):
+        parts = [jnp.ravel(leaf) for leaf, f in zip(leaves, is_float) if f]
+        return jnp.concatenate(parts) if parts else jnp.zeros(0)
+
+    def closed_loop(z, j):
+        x, cf = z[:n], z[n:]
+        leaves, off = [], 0
+        for leaf, f, shp, sz in zip(leaves_all, is_float, shapes, sizes):
+            if f:
+                leaves.append(cf[off : off + sz].reshape(shp))
+                off += sz
+            else:
+                leaves.append(leaf[j])
+        c = jax.tree_util.tree_unflatten(treedef, leaves)
+        u, c_next = backup(x, c, p)
+        x_next = step(x, system.clip(u), dt, p)
+        return jnp.concatenate([x_next, flat_float(jax.tree_util.tree_leaves(c_next))])
+
+    H = xs.shape[0] - 1
+    cf_all = jax.vmap(lambda j: flat_float([leaf[j] for leaf in leaves_all]))(jnp.arange(H + 1))
+    zs = jnp.concatenate([xs, cf_all], axis=1)
+    jac = jax.vmap(jax.jacfwd(closed_loop), in_axes=(0, 0))(zs[:-1], jnp.arange(H))
+    S0 = jnp.zeros((zs.shape[1], n)).at[:n, :n].set(jnp.eye(n))
+
+    def chain(Sj, Jj):
+        nxt = Jj @ Sj
+        return nxt, nxt
+
+    _, Ss = jax.lax.scan(chain, S0, jac)
+    return jnp.concatenate([S0[None], Ss])[:, :n, :]
+
+
+def select_points(H: int, window: int, keep_min: int) -> tuple[int, int, int]:
+    """Row reduction sizes ``(first, k, total)``: the first ``first`` points, ``k`` minima, the final point."""
+    if H + 1 <= window + keep_min + 1:
+        return H + 1, 0, H + 1
+    return window, keep_min, window + keep_min + 1
+
+
+class _Implicit(RTAFilter):
+    """Shared set-up of the implicit filters (see the subclasses)."""
+
+    def __init__(
+        self,
+        system,
+        constraints: Sequence[Constraint],
+        backup: BackupController,
+        *,
+        backup_window: int = 100,
+        backup_dt: float | None = None,
+        propagator=None,
+        model=None,
+        backup_set: Constraint | None = None,
+        fail_safe=None,
+        params: Any = None,
+        state_converter: Callable | None = None,
+    ):
+        if backup is None:
+            raise ValueError(f"{type(self).__name__} needs a backup controller")
+        self.system = system
+        self.constraints = tuple(constraints)
+        if not self.constraints:
+            raise ValueError(f"{type(self).__name__} needs at least one constraint")
+        self._names = unique_names(self.constraints, "constraint")
+        self.backup = backup
+        self.backup_window = int(backup_window)
+        if self.backup_window < 1:
+            raise ValueError(f"backup_window must be >= 1 step, got {backup_window}")
+        self.backup_dt = None if backup_dt is None else float(backup_dt)
+        self.propagator = system if propagator is None else propagator
+        self.model = system if model is None else model
+        if not getattr(self.model, "is_jax", False):
+            raise ValueError("the sensitivity model must be a JAX propagator (is_jax = True)")
+        self.backup_set = backup_set
+        self.fail_safe = default_fail_safe(system) if fail_safe is None else np.broadcast_to(
+            np.asarray(fail_safe, dtype=np.float64), (system.m,)
+        )
+        self.params = system.params if params is None else params
+        self.state_converter = state_converter
+        self._external = not getattr(self.propagator, "is_jax", False)
+        self._compiled_ext: dict[float, Callable] = {}
+
+    @property
+    def constraint_names(self) -> tuple[str, ...]:
+        return self._names
+
+    def init(self, c0=None):
+        return initial_state(self.constraints, self.backup, c0)
+
+    def _bdt(self, dt):
+        return dt if self.backup_dt is None else self.backup_dt
+
+    def _model_rollout(self, x0, c0, dt, p) -> Trajectory:
+        return self.model.rollout(x0, self.backup, c0, self.backup_window, self._bdt(dt), p)
+
+    def _values(self, x, p):
+        h = jnp.stack([c.value(x, p) for c in self.constraints])
+        phi = jnp.stack([c.monitor(x, p) for c in self.constraints])
+        return h, phi
+
+    # -- the trajectory: JAX, external, or the model standing in -----------
+    def _start(self, x, u_try, dt, p):
+        """Where the backup trajectory starts (x for ASIF, the one-step prediction for Simplex)."""
+        raise NotImplementedError
+
+    def _trajectory(self, state, x, u_try, dt, p, ext):
+        """``(xs, cs, source)``; ``ext`` is ``None`` or an external ``(xs, cs, ok)``."""
+        if ext is None:
+            traj = self._model_rollout(self._start(x, u_try, dt, p), state.c, dt, p)
+            return traj.xs, traj.cs, jnp.int32(SOURCE_JAX)
+        xs_e, cs_e, ok = ext
+        cs_e = jax.tree_util.tree_map(lambda a, ref: jnp.asarray(a, jnp.asarray(ref).dtype), cs_e, state.c)
+
+        def model(_):
+            t = self._model_rollout(self._start(x, u_try, dt, p), state.c, dt, p)
+            return t.xs, t.cs
+
+        xs, cs = jax.lax.cond(ok, lambda _: (jnp.asarray(xs_e, jnp.float64), cs_e), model, None)
+        return xs, cs, jnp.where(ok, SOURCE_EXTERNAL, SOURCE_MODEL_FALLBACK).astype(jnp.int32)
+
+    def _host_trajectory(self, state, x, u_des, dt, p):
+        x = np.asarray(x, np.float64)
+        u_try = np.clip(np.asarray(u_des, np.float64), self.system.control_lower, self.system.control_upper)
+        try:
+            x0 = self._host_start(x, u_try, dt, p)
+            traj = self.propagator.rollout(x0, self.backup, state.c, self.backup_window, self._bdt(dt), p)
+            ok = bool(traj.ok)
+            xs, cs = traj.xs, traj.cs
+        except Exception as exc:  # noqa: BLE001 - an external simulator may fail in any way
+            self.last_propagator_error = exc
+            ok = False
+        if not ok:  # shapes must stay static for the jitted core
+            xs = np.zeros((self.backup_window + 1, self.system.n))
+            cs = jax.tree_util.tree_map(
+                lambda a: np.zeros((self.backup_window + 1,) + np.shape(a), np.asarray(a).dtype), state.c
+            )
+        return xs, cs, np.bool_(ok)
+
+    def _host_start(self, x, u_try, dt, p):
+        raise NotImplementedError
+
+    # -- functional and object forms ----------------------------------------
+    def step(self, state, x, u_des, dt, p=None):
+        """Functional step. Pure and jittable with a JAX propagator; with an external one it runs the
+        simulator on the host first (not jittable)."""
+        p = self.params if p is None else p
+        ext = self._host_trajectory(state, x, u_des, dt, p) if self._external else None
+        return self._core(state, x, u_des, dt, p, ext)
+
+    def _run(self, dt, x, u_des, p):
+        if not self._external:
+            return super()._run(dt, x, u_des, p)
+        ext = self._host_trajectory(self._state, x, u_des, dt, p)
+        fn = self._compiled_ext.get(dt)
+        if fn is None:
+
+            def packed(state, x, u_des, p, ext):
+                u, state, info = self._core(state, x, u_des, dt, p, ext)
+                return pack_info(u, info), state
+
+            fn = jax.jit(packed)
+            self._compiled_ext[dt] = fn
+        return fn(self._state, x, u_des, p, ext)
+
+
+class ImplicitSimplex(_Implicit):
+    """Implicit Simplex.
+
+    Predicts one step under the desired command (clipped to the bounds), then
+    rolls the backup forward ``backup_window`` steps from the prediction; the
+    desired command is kept only if every enabled constraint holds at every
+    trajectory point (and ``backup_set`` at the final one). Otherwise the
+    backup action is applied, and kept for ``latch_steps`` more steps.
+
+    Args:
+        system: the plant model (also the default propagator and sensitivity model).
+        constraints: allowable-set constraints φ ≥ 0 (checked along the trajectory).
+        backup: the backup controller.
+        backup_window: trajectory length in steps.
+        backup_dt: trajectory step (default: the control period ``dt``).
+        propagator: JAX propagator or an external one (``is_jax = False``).
+        model: JAX model used when the external propagator fails (default ``system``).
+        backup_set: optional constraint required at the final trajectory point.
+        latch_steps: steps to stay on the backup after a switch.
+    """
+
+    def __init__(self, system, constraints, backup, *, latch_steps: int = 0, **kw):
+        super().__init__(system, constraints, backup, **kw)
+        self.latch_steps = int(latch_steps)
+        self._labels = self._names + (("backup_set",) if self.backup_set is not None else ())
+        self._object_setup()
+
+    @property
+    def row_labels(self) -> tuple[str, ...]:
+        return self._labels
+
+    def _start(self, x, u_try, dt, p):
+        return self.model.step(x, u_try, dt, p)
+
+    def _host_start(self, x, u_try, dt, p):
+        return self.propagator.step(x, u_try, dt, p)
+
+    def _core(self, state, x, u_des, dt, p, ext):
+        x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
+        u_try = self.system.clip(u_in)
+        xs, _, source = self._trajectory(state, x_in, u_try, dt, p, ext)
+        vals = jnp.stack([jax.vmap(lambda z, c=c: c.value(z, p))(xs) for c in self.constraints])  # (nc, H+1)
+        worst = jnp.where(jnp.isfinite(vals), vals, -jnp.inf)
+        violated = state.enabled & jnp.any(worst < 0, axis=1)
+        points = jnp.argmin(worst, axis=1).astype(jnp.int32)
+        if self.backup_set is not None:
+            hb = self.backup_set.value(xs[-1], p)
+            violated = jnp.concatenate([violated, ~(hb >= 0)[None]])
+            points = jnp.concatenate([points, jnp.array([self.backup_window], jnp.int32)])
+        u, c_next, latch, mode, status = switch_decision(
+            self.system, state, self.backup, jnp.any(violated), u_try, x_in, p, self.latch_steps
+        )
+        status = jnp.where(finite, status, S.INVALID_INPUT)
+        state = state._replace(c=c_next, latch=latch)
+        xr = jnp.asarray(x, jnp.float64)
+        d = decide(self.system, jnp.asarray(u_des, jnp.float64), u, status, mode, self.backup, self.fail_safe, xr, state.c, p)
+        h, phi = self._values(x_in, p)
+        info = FilterInfo(d.intervening, violated, h, phi, d.status, d.fallback, d.mode, points, source)
+        return d.u, state._replace(c=d.c), info
+
+
+class ImplicitASIF(_Implicit):
+    """Implicit ASIF.
+
+    Rolls the backup forward from the current state and enforces, at
+    trajectory points ``φj``, the rows
+    ``∇φ(φj)·Sj·(f(x) + g(x)u) + α(φ(φj)) ≥ 0`` (and the ``backup_set`` row at
+    the final point), the direct rows and the control bounds, minimising
+    ``‖u − u_des‖²``. Row reduction keeps the first ``window`` points, the
+    ``keep_min`` points of least constraint value among the rest, and the
+    final point; labels name the constraint and point (``"name@j"``).
+
+    Args (beyond :class:`ImplicitSimplex`'s):
+        window: trajectory points always kept (from the start).
+        keep_min: further points kept per constraint, those of least value.
+        condition: ``"continuous"`` (the rows above) or ``"discrete"``:
+            ``ẋ`` replaced by ``(x⁺(u) − x)/dt`` with ``x⁺`` from the model,
+            linearised in ``u`` around the clipped desired command.
+        rows, backend, qp_options: as for :class:`~rta_service.ExplicitASIF`.
+    """
+
+    def __init__(
+        self,
+        system,
+        constraints,
+        backup,
+        *,
+        window: int = 5,
+        keep_min: int = 5,
+        condition: str = "continuous",
+        rows: Sequence[InequalityRow] = (),
+        backend: str = "jax",
+        qp_options: dict | None = None,
+        **kw,
+    ):
+        super().__init__(system, constraints, backup, **kw)
+        if condition not in ("continuous", "discrete"):
+            raise ValueError(f"condition must be 'continuous' or 'discrete', got {condition!r}")
+        self.condition = condition
+        self.rows = tuple(rows)
+        unique_names(self.rows, "row")
+        self.backend = backend
+        self.qp_options = dict(qp_options or {})
+        self._first, self._k, self._npts = select_points(self.backup_window, int(window), int(keep_min))
+        labels: list[str] = []
+        soft: list[int] = []  # slack index per row, -1 for hard rows
+        slack_weights: list[float] = []
+        for c in self.constraints:
+            s_idx = -1
+            if c.soft:
+                s_idx = len(slack_weights)
+                slack_weights.append(c.slack_weight)
+            labels += [c.name] * self._npts
+            soft += [s_idx] * self._npts
+        if self.backup_set is not None:
+            labels.append("backup_set")
+            soft.append(-1)
+        labels += [r.name for r in self.rows]
+        soft += [-1] * len(self.rows)
+        sel = np.zeros((len(labels), len(slack_weights)))
+        for i, s_idx in enumerate(soft):
+            if s_idx >= 0:
+                sel[i, s_idx] = 1.0
+        self._layout = SlackLayout(sel, np.asarray(slack_weights, dtype=np.float64))
+        self._labels = tuple(labels)
+        self._object_setup()
+
+    @property
+    def row_labels(self) -> tuple[str, ...]:
+        return self._labels
+
+    def _start(self, x, u_try, dt, p):
+        return x
+
+    def _host_start(self, x, u_try, dt, p):
+        return x
+
+    def _point_indices(self, values):
+        """Indices of the kept trajectory points for one constraint's values along the trajectory."""
+        H = self.backup_window
+        first = jnp.arange(self._first)
+        if self._k == 0:
+            return first
+        middle = values[self._first : H]
+        _, idx = jax.lax.top_k(-jnp.where(jnp.isfinite(middle), middle, -jnp.inf), self._k)
+        return jnp.concatenate([first, self._first + idx, jnp.array([H])])
+
+    def _dynamics_terms(self, x, u_try, dt, p):
+        """``(f_eff, g_eff)`` with ``ẋ ≈ f_eff + g_eff u``."""
+        if self.condition == "continuous":
+            return self.system.f(x, p), self.system.g(x, p)
+        x_plus = self.model.step(x, u_try, dt, p)
+        Bd = jax.jacfwd(lambda u: self.model.step(x, u, dt, p))(u_try)
+        return (x_plus - x - Bd @ u_try) / dt, Bd / dt
+
+    def _core(self, state, x, u_des, dt, p, ext):
+        x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
+        u_try = self.system.clip(u_in)
+        xs, cs, source = self._trajectory(state, x_in, u_try, dt, p, ext)
+        Ss = trajectory_sensitivities(self.model.step, self.backup, self.system, xs, cs, self._bdt(dt), p)
+        f_eff, g_eff = self._dynamics_terms(x_in, u_try, dt, p)
+        A_rows, b_rows, pts = [], [], []
+        for k, c in enumerate(self.constraints):
+            vals = jax.vmap(lambda z, c=c: c.value(z, p))(xs)
+            idx = self._point_indices(vals)
+            grads = jax.vmap(jax.grad(lambda z, c=c: c.value(z, p)))(xs[idx])  # (P, n)
+            dS = jnp.einsum("pn,pnk->pk", grads, Ss[idx])  # ∇φ(φj) Sj
+            v = vals[idx]
+            A_rows.append(dS @ g_eff)
+            b_rows.append(jnp.where(state.enabled[k], -(dS @ f_eff + c.strengthen(v)), -jnp.inf))
+            pts.append(idx.astype(jnp.int32))
+        if self.backup_set is not None:
+            bs = self.backup_set
+            vb, gb = jax.value_and_grad(lambda z: bs.value(z, p))(xs[-1])
+            dS = gb @ Ss[-1]
+            A_rows.append((dS @ g_eff)[None])
+            b_rows.append(-(dS @ f_eff + bs.strengthen(vb))[None])
+            pts.append(jnp.array([self.backup_window], jnp.int32))
+        for r in self.rows:
+            a, b = r.row(x_in, p)
+            A_rows.append(a[None])
+            b_rows.append(b[None])
+            pts.append(jnp.array([-1], jnp.int32))
+        A = jnp.concatenate(A_rows)
+        b = jnp.concatenate(b_rows)
+        # A trajectory row the control cannot act on (e.g. a position constraint at
+        # j = 0, relative degree 2) is not a condition on u: enforcing it would only
+        # make the QP infeasible. Invariance is carried by the later points.
+        n_traj = A.shape[0] - len(self.rows)
+        authority = jnp.linalg.norm(A, axis=1) > 1e-9 * (1.0 + jnp.abs(b))
+        drop = (jnp.arange(A.shape[0]) < n_traj) & ~authority
+        b = jnp.where(drop, -jnp.inf, b)
+        qp = solve_safety_qp(self.system, u_in, A, b, self._layout, self.backend, self.qp_options)
+        status = jnp.where(finite, qp.status, S.INVALID_INPUT)
+        xr = jnp.asarray(x, jnp.float64)
+        d = decide(self.system, jnp.asarray(u_des, jnp.float64), qp.u, status, MODE_QP, self.backup, self.fail_safe, xr, state.c, p)
+        h, phi = self._values(x_in, p)
+        info = FilterInfo(
+            d.intervening, qp.active & (status == S.OK), h, phi, d.status, d.fallback, d.mode,
+            jnp.concatenate(pts), source,
+        )
+        return d.u, state._replace(c=d.c), info

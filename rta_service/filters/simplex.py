@@ -1,0 +1,129 @@
+"""Explicit Simplex: pass the desired command unless its one-step prediction leaves the safe set."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import rta_service._x64  # noqa: F401
+from rta_service import status as S
+from rta_service.backup import BackupController
+from rta_service.constraints import Constraint, unique_names
+from rta_service.filters.base import (
+    MODE_BACKUP,
+    MODE_PRIMARY,
+    SOURCE_NONE,
+    FilterInfo,
+    RTAFilter,
+    decide,
+    default_fail_safe,
+    initial_state,
+    prepare_inputs,
+)
+
+
+def constraint_values(constraints, x, p):
+    h = jnp.stack([c.value(x, p) for c in constraints])
+    phi = jnp.stack([c.monitor(x, p) for c in constraints])
+    return h, phi
+
+
+def switch_decision(system, state, backup, unsafe_now, u_des_clipped, x, p, latch_steps):
+    """Latched switching between the desired command and the backup.
+
+    Returns ``(u_candidate, c_next, latch_next, mode, status)``; a backup
+    that yields a non-finite action gives status ``NONFINITE`` so the
+    fail-safe rule takes over.
+    """
+    use_backup = unsafe_now | (state.latch > 0)
+    u_b, c_b = backup(x, state.c, p)
+    u_b = system.clip(u_b)
+    u = jnp.where(use_backup, u_b, u_des_clipped)
+    c_next = jax.tree_util.tree_map(lambda new, old: jnp.where(use_backup, new, old), c_b, state.c)
+    latch_next = jnp.where(unsafe_now, jnp.int32(latch_steps), jnp.maximum(state.latch - 1, 0)).astype(jnp.int32)
+    status = jnp.where(jnp.all(jnp.isfinite(u)), S.OK, S.NONFINITE)
+    mode = jnp.where(use_backup, MODE_BACKUP, MODE_PRIMARY)
+    return u, c_next, latch_next, mode, status
+
+
+class ExplicitSimplex(RTAFilter):
+    """Explicit Simplex with an optional latch.
+
+    Predicts one step under the desired command (clipped to the bounds) with
+    the propagator; if any enabled constraint ``h`` would be negative at the
+    predicted state, applies the backup controller instead, and keeps it for
+    ``latch_steps`` further steps.
+
+    Args:
+        system: the plant model.
+        constraints: control-invariant constraints ``h ≥ 0``.
+        backup: the backup controller (drives the system to safety).
+        latch_steps: steps to stay on the backup after a switch (0 = none).
+        propagator: next-state model; defaults to ``system`` (RK4 or exact).
+        fail_safe: action when even the backup fails (non-finite).
+        params, state_converter: as for :class:`ExplicitASIF`.
+    """
+
+    def __init__(
+        self,
+        system,
+        constraints: Sequence[Constraint],
+        backup: BackupController,
+        *,
+        latch_steps: int = 0,
+        propagator=None,
+        fail_safe=None,
+        params: Any = None,
+        state_converter: Callable | None = None,
+    ):
+        if backup is None:
+            raise ValueError("ExplicitSimplex needs a backup controller")
+        self.system = system
+        self.constraints = tuple(constraints)
+        if not self.constraints:
+            raise ValueError("ExplicitSimplex needs at least one constraint")
+        self._names = unique_names(self.constraints, "constraint")
+        self.backup = backup
+        self.latch_steps = int(latch_steps)
+        self.propagator = system if propagator is None else propagator
+        if not getattr(self.propagator, "is_jax", False):
+            raise ValueError("ExplicitSimplex needs a JAX propagator (is_jax = True)")
+        self.fail_safe = default_fail_safe(system) if fail_safe is None else np.broadcast_to(
+            np.asarray(fail_safe, dtype=np.float64), (system.m,)
+        )
+        self.params = system.params if params is None else params
+        self.state_converter = state_converter
+        self._object_setup()
+
+    @property
+    def constraint_names(self) -> tuple[str, ...]:
+        return self._names
+
+    @property
+    def row_labels(self) -> tuple[str, ...]:
+        return self._names
+
+    def init(self, c0=None):
+        return initial_state(self.constraints, self.backup, c0)
+
+    def step(self, state, x, u_des, dt, p=None):
+        p = self.params if p is None else p
+        x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
+        u_try = self.system.clip(u_in)
+        h, phi = constraint_values(self.constraints, x_in, p)
+        h_next, _ = constraint_values(self.constraints, self.propagator.step(x_in, u_try, dt, p), p)
+        violated = state.enabled & ~(h_next >= 0)
+        u, c_next, latch, mode, status = switch_decision(
+            self.system, state, self.backup, jnp.any(violated), u_try, x_in, p, self.latch_steps
+        )
+        status = jnp.where(finite, status, S.INVALID_INPUT)
+        state = state._replace(c=c_next, latch=latch)
+        d = decide(self.system, jnp.asarray(u_des, jnp.float64), u, status, mode, self.backup, self.fail_safe, jnp.asarray(x, jnp.float64), state.c, p)
+        info = FilterInfo(
+            d.intervening, violated, h, phi, d.status, d.fallback, d.mode,
+            jnp.full(len(self._names), -1, jnp.int32), jnp.int32(SOURCE_NONE),
+        )
+        return d.u, state._replace(c=d.c), info
