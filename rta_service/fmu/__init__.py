@@ -1,0 +1,54 @@
+"""FMI co-simulation plants: build the bundled C FMUs, wrap any FMI 2.0 FMU as a propagator or plant.
+
+- :func:`build_fmu` compiles ``fmu/<model>`` (``cwh``: Clohessy-Wiltshire
+  deputy; ``msd``: mass-spring-damper without FMU-state support) into a
+  cached ``.fmu``.
+- :class:`FMUPropagator` / :class:`FMUPlant` drive an FMU through fmpy,
+  configured by variable names (``prop.mode`` is ``"rewind"`` or ``"reinit"``).
+"""
+
+from .build import available_models, build_fmu, default_cache_dir, source_dir
+from .errors import (
+    FMUBuildError,
+    FMUCallError,
+    FMUError,
+    FMUFormatError,
+    FMUKindError,
+    FMUNotFoundError,
+    FMUPlatformError,
+    FMUVariableError,
+)
+from .propagator import FMUPlant, FMUPropagator, FMUSnapshot, jitted_backup
+
+CWH_STATE = ["x", "y", "z", "vx", "vy", "vz"]
+CWH_INPUTS = ["Fx", "Fy", "Fz"]
+
+
+def cwh_propagator(out_dir=None, *, m: float = 12.0, n: float = 0.001027, plant: bool = False, **kwargs) -> FMUPropagator:
+    """Build (cached) the CWH FMU and wrap it: state ``x..vz``, inputs ``Fx..Fz``."""
+    cls = FMUPlant if plant else FMUPropagator
+    params = {"m": m, "n": n, **kwargs.pop("parameters", {})}
+    return cls(build_fmu(out_dir), state=CWH_STATE, inputs=CWH_INPUTS, parameters=params, **kwargs)
+
+
+__all__ = [
+    "FMUPropagator",
+    "FMUPlant",
+    "FMUSnapshot",
+    "build_fmu",
+    "source_dir",
+    "default_cache_dir",
+    "available_models",
+    "cwh_propagator",
+    "jitted_backup",
+    "CWH_STATE",
+    "CWH_INPUTS",
+    "FMUError",
+    "FMUNotFoundError",
+    "FMUFormatError",
+    "FMUKindError",
+    "FMUPlatformError",
+    "FMUVariableError",
+    "FMUCallError",
+    "FMUBuildError",
+]

@@ -1,0 +1,52 @@
+"""Exceptions raised when loading or driving an FMU.
+
+Every exception derives from :class:`FMUError`, so ``except FMUError`` catches
+all of them. Load-time problems raise; a failure *during a rollout* does not
+raise but returns ``Trajectory(ok=False, ...)`` (see ``FMUPropagator``).
+"""
+
+from __future__ import annotations
+
+
+class FMUError(Exception):
+    """Base class of all FMU errors."""
+
+
+class FMUNotFoundError(FMUError, FileNotFoundError):
+    """The FMU file does not exist."""
+
+
+class FMUFormatError(FMUError):
+    """The file is not a readable FMU (not a zip, no or invalid modelDescription.xml)."""
+
+
+class FMUKindError(FMUError):
+    """The FMU does not offer what is needed (e.g. model exchange only, unsupported FMI version)."""
+
+
+class FMUPlatformError(FMUError):
+    """The FMU has no binary for this platform."""
+
+
+class FMUVariableError(FMUError, KeyError):
+    """A configured variable name does not exist in the FMU, or has the wrong type/causality."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class FMUCallError(FMUError):
+    """An FMI function returned an error status (fmi2Error/fmi2Fatal or discard where not allowed)."""
+
+    def __init__(self, function: str, status: int, detail: str = ""):
+        labels = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+        msg = f"{function} returned status {status} ({labels.get(status, 'illegal')})"
+        if detail:
+            msg += f": {detail}"
+        super().__init__(msg)
+        self.function = function
+        self.status = status
+
+
+class FMUBuildError(FMUError):
+    """Compiling a source FMU failed."""

@@ -1,0 +1,790 @@
+"""An FMI 2.0 co-simulation FMU as a propagator (``is_jax = False``) and as a plant.
+
+``FMUPropagator`` wraps any FMI 2.0 co-simulation FMU through fmpy, configured
+by variable NAMES: which variables are the state, which are the inputs, which
+parameters to set. It implements the :class:`rta_service.propagators.Propagator`
+protocol on numpy arrays, and the plant interface (``advance``, ``reset``,
+``close``, context manager) for use as the truth model of a simulation.
+
+Putting the FMU at an arbitrary state ``x0``
+--------------------------------------------
+A rollout from ``x0`` needs the FMU *at* ``x0``. For each state variable the
+propagator needs a *setter*: a variable that, when written, sets that state
+component. It is found as (first match wins):
+
+1. ``state_setters=[...]`` given explicitly;
+2. the state variable itself, if it can be written in Step Mode
+   (``causality="input"``, or ``causality="parameter"`` with
+   ``variability="tunable"``);
+3. a variable named ``<state>0``, ``<state>_0`` or ``<state>_start`` (the usual
+   naming of start-value parameters).
+
+A setter is *live* when it can be written in Step Mode (input, or tunable
+parameter; the FMU must then treat the write as a re-seed of the state, as the
+bundled CWH FMU does for ``x0..vz0``), or *init-only* (a fixed parameter or a
+variable with ``initial="exact"/"approx"``, used as a start value on
+re-initialisation). Outputs of a generic FMU are never writable, so its state
+is placed either through live setters or by re-initialisation.
+
+Modes (``prop.mode``)
+---------------------
+``"rewind"`` (needs ``canGetAndSetFMUstate``): each rollout saves the live FMU
+    state (``fmi2GetFMUstate``), places ``x0`` (live setters: write them;
+    init-only setters: ``fmi2Reset`` + parameters + start values +
+    initialisation), runs, and restores the saved state (``fmi2SetFMUstate``)
+    and frees it. The live state is left bit-exactly as it was.
+``"reinit"`` (any FMU): each rollout resets the FMU, sets parameters and the
+    start values and initialises it (start time ``start_time``). The live
+    state is lost; when the instance is also used as a plant, the next
+    ``advance`` re-initialises it at the last known live state (exact only
+    for FMUs whose whole state is the named state variables).
+
+``prop.state_setting`` says how ``x0`` is placed: ``"live"`` or ``"reinit"``.
+
+Failures
+--------
+Load problems raise :class:`~rta_service.fmu.errors.FMUError` subclasses. A
+failing FMI call *during a rollout* (status Discard/Error/Fatal) does not
+raise: the rollout returns ``Trajectory(ok=False, ...)`` with the states after
+the failure point set to NaN (``prop.last_error`` says why), the FMU is
+rewound (or re-instantiated if it cannot be), and the next call retries.
+The plant methods (``advance``, ``reset``) raise :class:`FMUCallError`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import pathlib
+import shutil
+import tempfile
+import weakref
+import zipfile
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+import rta_service._x64  # noqa: F401
+from rta_service.propagators import Trajectory
+
+from .errors import (
+    FMUCallError,
+    FMUError,
+    FMUFormatError,
+    FMUKindError,
+    FMUNotFoundError,
+    FMUPlatformError,
+    FMUVariableError,
+)
+
+__all__ = ["FMUPropagator", "FMUPlant", "FMUSnapshot", "jitted_backup"]
+
+_OK_MAX = 1  # fmi2OK = 0, fmi2Warning = 1; anything above is a failure
+_c_double_p = ctypes.POINTER(ctypes.c_double)
+_c_uint_p = ctypes.POINTER(ctypes.c_uint)
+
+
+# --------------------------------------------------------------- backups ---
+_JIT_CACHE: "weakref.WeakKeyDictionary[Any, Callable]" = weakref.WeakKeyDictionary()
+_JIT_CACHE_STRONG: dict[int, tuple[Any, Callable]] = {}
+
+
+def jitted_backup(backup) -> Callable:
+    """``jax.jit`` of ``backup(x, c, p)``, compiled once per backup object."""
+    try:
+        return _JIT_CACHE[backup]
+    except KeyError:
+        pass
+    except TypeError:  # not weak-referenceable
+        hit = _JIT_CACHE_STRONG.get(id(backup))
+        if hit is not None and hit[0] is backup:
+            return hit[1]
+    import jax
+
+    fn = jax.jit(lambda x, c, p: backup(x, c, p))
+    try:
+        _JIT_CACHE[backup] = fn
+    except TypeError:
+        _JIT_CACHE_STRONG[id(backup)] = (backup, fn)
+    return fn
+
+
+def _to_device_tree(p):
+    """Convert the leaves of ``p`` once per call (not once per step)."""
+    if p is None:
+        return None
+    try:
+        import jax
+        import jax.numpy as jnp
+
+        return jax.tree_util.tree_map(jnp.asarray, p)
+    except Exception:
+        return p
+
+
+def _stack_trees(trees: list):
+    import jax
+
+    leaves0, treedef = jax.tree_util.tree_flatten(trees[0])
+    if not leaves0:
+        return trees[0]
+    cols = [jax.tree_util.tree_leaves(t) for t in trees]
+    stacked = [np.stack([np.asarray(c[i]) for c in cols]) for i in range(len(leaves0))]
+    return jax.tree_util.tree_unflatten(treedef, stacked)
+
+
+# ------------------------------------------------------------- snapshots ---
+@dataclass(frozen=True)
+class FMUSnapshot:
+    """A serialised FMU state plus the master's view of time and state."""
+
+    time: float
+    x: np.ndarray
+    data: bytes
+
+
+# --------------------------------------------------------------- loading ---
+def _platform_dirs() -> list[str]:
+    import fmpy
+
+    dirs = [f"binaries/{fmpy.platform}/"]
+    return dirs
+
+
+def _inspect_archive(path: pathlib.Path):
+    """Checks that turn a bad file into a clear error, before fmpy sees it."""
+    if not path.exists():
+        raise FMUNotFoundError(f"FMU file not found: {path}")
+    if path.is_dir():
+        if not (path / "modelDescription.xml").is_file():
+            raise FMUFormatError(f"{path} is a folder without modelDescription.xml (not an extracted FMU)")
+        names = [str(p.relative_to(path)).replace(os.sep, "/") for p in path.rglob("*")]
+        return names
+    if not zipfile.is_zipfile(path):
+        raise FMUFormatError(f"{path} is not an FMU (not a zip archive)")
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+    except zipfile.BadZipFile as exc:
+        raise FMUFormatError(f"{path} is not a readable zip archive: {exc}") from exc
+    if "modelDescription.xml" not in names:
+        raise FMUFormatError(f"{path} is not an FMU: the archive has no modelDescription.xml")
+    return names
+
+
+def _describe_vars(md) -> str:
+    groups: dict[str, list[str]] = {}
+    for v in md.modelVariables:
+        groups.setdefault(v.causality or "local", []).append(v.name)
+    return "; ".join(f"{k}: {', '.join(vs)}" for k, vs in sorted(groups.items()))
+
+
+def _live_settable(v) -> bool:
+    return v.causality == "input" or (v.causality == "parameter" and v.variability == "tunable")
+
+
+def _init_settable(v) -> bool:
+    if v.variability == "constant":
+        return False
+    return _live_settable(v) or v.causality == "parameter" or v.initial in ("exact", "approx")
+
+
+class FMUPropagator:
+    """An FMI 2.0 co-simulation FMU as a propagator and as a plant.
+
+    Args:
+        path: the ``.fmu`` file (or an extracted FMU folder).
+        state: names of the variables that make up the state vector ``x``.
+        inputs: names of the input variables that make up ``u``.
+        parameters: ``{name: value}`` set before initialisation (and after
+            every re-initialisation).
+        outputs: extra variable names readable with :meth:`read_outputs`.
+        step_size: largest internal ``doStep`` size; a ``dt`` larger than it
+            is split into equal sub-steps. ``None``: one ``doStep`` per ``dt``.
+        instance_name: the FMI instance name.
+        mode: ``"auto"`` (rewind when the FMU can get/set its state, else
+            reinit), ``"rewind"`` or ``"reinit"``.
+        state_setters: names of the variables that set each state component
+            (see the module docstring); ``None`` finds them.
+        param_map: ``{key: fmu_name}``: when a call's ``p`` is a mapping,
+            ``p[key]`` is written to ``fmu_name`` for that call only.
+        x0: the plant's initial state (default: the FMU's start values).
+        start_time: the FMU's start time.
+    """
+
+    is_jax = False
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        state: Sequence[str],
+        inputs: Sequence[str],
+        parameters: Mapping[str, float] | None = None,
+        outputs: Sequence[str] | None = None,
+        step_size: float | None = None,
+        instance_name: str = "rta_service",
+        mode: str = "auto",
+        state_setters: Sequence[str] | None = None,
+        param_map: Mapping[str, str] | None = None,
+        x0: Sequence[float] | None = None,
+        start_time: float = 0.0,
+    ):
+        if mode not in ("auto", "rewind", "reinit"):
+            raise ValueError(f"mode must be 'auto', 'rewind' or 'reinit', not {mode!r}")
+        if step_size is not None and not (step_size > 0):
+            raise ValueError("step_size must be positive")
+        self.path = pathlib.Path(path)
+        self.state_names = list(state)
+        self.input_names = list(inputs)
+        self.output_names = list(outputs or [])
+        self.parameters = dict(parameters or {})
+        self.param_map = dict(param_map or {})
+        self.step_size = step_size
+        self.instance_name = instance_name
+        self.start_time = float(start_time)
+        self.last_error: str | None = None
+        self.last_ok = True
+        self._log: deque = deque(maxlen=20)
+        self._fmu = None
+        self._unzipdir = None
+        self._closed = False
+
+        names = _inspect_archive(self.path)
+        from fmpy import read_model_description
+
+        try:
+            md = read_model_description(str(self.path))
+        except Exception as exc:
+            raise FMUFormatError(f"{self.path}: invalid modelDescription.xml: {exc}") from exc
+        self.model_description = md
+        if not str(md.fmiVersion).startswith("2"):
+            raise FMUKindError(f"{self.path}: FMI {md.fmiVersion} is not supported (FMI 2.0 co-simulation only)")
+        if md.coSimulation is None:
+            raise FMUKindError(f"{self.path}: not a co-simulation FMU (model exchange only)")
+        cs = md.coSimulation
+        self.model_identifier = cs.modelIdentifier
+        import fmpy
+
+        libname = f"{cs.modelIdentifier}{fmpy.sharedLibraryExtension}"
+        want = f"binaries/{fmpy.platform}/{libname}"
+        if want not in names:
+            plats = sorted({n.split("/")[1] for n in names if n.startswith("binaries/") and n.count("/") >= 2 and n.split("/")[1]})
+            raise FMUPlatformError(
+                f"{self.path}: no binary for this platform ({want} missing); "
+                f"platforms in the FMU: {', '.join(plats) if plats else 'none'}"
+            )
+
+        # ---- variables by name
+        self._vars = {v.name: v for v in md.modelVariables}
+
+        def lookup(name: str, role: str):
+            v = self._vars.get(name)
+            if v is None:
+                raise FMUVariableError(
+                    f"{self.path.name}: no variable named {name!r} (wanted as {role}). Available: {_describe_vars(md)}"
+                )
+            if v.type != "Real":
+                raise FMUVariableError(f"{self.path.name}: {role} variable {name!r} has type {v.type}, not Real")
+            return v
+
+        sv = [lookup(n, "state") for n in self.state_names]
+        iv = [lookup(n, "input") for n in self.input_names]
+        for v in iv:
+            if not _live_settable(v):
+                raise FMUVariableError(
+                    f"{self.path.name}: input {v.name!r} has causality={v.causality}, variability={v.variability}; "
+                    "inputs must be causality='input' (or tunable parameters)"
+                )
+        ov = [lookup(n, "output") for n in self.output_names]
+        pv = {n: lookup(n, "parameter") for n in self.parameters}
+        for n, v in pv.items():
+            if not _init_settable(v):
+                raise FMUVariableError(f"{self.path.name}: {n!r} (causality={v.causality}) cannot be set")
+        for key, n in self.param_map.items():
+            lookup(n, f"parameter for p[{key!r}]")
+
+        # ---- state setters
+        setters = []
+        if state_setters is not None:
+            if len(state_setters) != len(sv):
+                raise ValueError("state_setters must name one variable per state component")
+            setters = [lookup(n, "state setter") for n in state_setters]
+        else:
+            for v in sv:
+                if _live_settable(v):
+                    setters.append(v)
+                    continue
+                cand = None
+                for alt in (f"{v.name}0", f"{v.name}_0", f"{v.name}_start"):
+                    a = self._vars.get(alt)
+                    if a is not None and a.type == "Real" and _init_settable(a):
+                        cand = a
+                        break
+                setters.append(cand)
+        self._can_rewind = bool(cs.canGetAndSetFMUstate)
+        self._can_serialize = bool(cs.canSerializeFMUstate)
+        self.mode = ("rewind" if self._can_rewind else "reinit") if mode == "auto" else mode
+        if self.mode == "rewind" and not self._can_rewind:
+            raise FMUKindError(f"{self.path.name}: mode='rewind' needs canGetAndSetFMUstate, which this FMU lacks")
+        missing = [sv[i].name for i, s in enumerate(setters) if s is None or not _init_settable(s)]
+        if missing:
+            raise FMUVariableError(
+                f"{self.path.name}: cannot place state component(s) {', '.join(missing)}: the state variable is not "
+                "writable and no start-value parameter (<name>0, <name>_0, <name>_start) was found; pass "
+                f"state_setters=[...]. Available: {_describe_vars(md)}"
+            )
+        self._setters = setters
+        self._setters_live = all(_live_settable(s) for s in setters)
+        self.state_setting = "live" if (self._setters_live and self.mode == "rewind") else "reinit"
+        self.setter_names = [s.name for s in setters]
+
+        # ---- buffers
+        def vr_array(vs):
+            return (ctypes.c_uint * max(1, len(vs)))(*[v.valueReference for v in vs])
+
+        self.n = len(sv)
+        self.m = len(iv)
+        self._vr_x = vr_array(sv)
+        self._vr_u = vr_array(iv)
+        self._vr_set = vr_array(setters)
+        self._vr_o = vr_array(ov)
+        self._bx = np.zeros(self.n)
+        self._bu = np.zeros(self.m)
+        self._bs = np.zeros(self.n)
+        self._bo = np.zeros(len(ov))
+        self._px = self._bx.ctypes.data_as(_c_double_p)
+        self._pu = self._bu.ctypes.data_as(_c_double_p)
+        self._ps = self._bs.ctypes.data_as(_c_double_p)
+        self._po = self._bo.ctypes.data_as(_c_double_p)
+
+        self._x_init = None if x0 is None else np.asarray(x0, dtype=np.float64).copy()
+        if self._x_init is not None and self._x_init.shape != (self.n,):
+            raise ValueError(f"x0 must have shape ({self.n},)")
+
+        # ---- instantiate and initialise
+        self._unzipdir = tempfile.mkdtemp(prefix="rta-fmu-")
+        try:
+            if self.path.is_dir():
+                shutil.copytree(self.path, self._unzipdir, dirs_exist_ok=True)
+            else:
+                fmpy.extract(str(self.path), self._unzipdir)
+            self._instantiate()
+            self._live_dirty = False
+            self._initialize(self._x_init, None)
+            self._t = self.start_time
+            self._x_live = self._read_state()
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------ internals
+    def _make_callbacks(self):
+        from fmpy.fmi2 import (
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
+        from fmpy import calloc, free
+
+        log = self._log
+
+        def logger(env, name, status, category, message):
+            try:
+                log.append((int(status), (message or b"").decode("utf-8", "replace")))
+            except Exception:
+                pass
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(logger)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        try:
+            from fmpy.logging import addLoggerProxy
+
+            addLoggerProxy(ctypes.byref(cb))
+        except Exception:
+            pass
+        return cb
+
+    def _instantiate(self):
+        from fmpy.fmi2 import FMU2Slave
+
+        md = self.model_description
+        try:
+            fmu = FMU2Slave(
+                guid=md.guid,
+                unzipDirectory=self._unzipdir,
+                modelIdentifier=self.model_identifier,
+                instanceName=self.instance_name,
+            )
+        except Exception as exc:
+            raise FMUPlatformError(f"{self.path.name}: cannot load the FMU's binary: {exc}") from exc
+        self._callbacks = self._make_callbacks()
+        try:
+            fmu.instantiate(callbacks=self._callbacks)
+        except Exception as exc:
+            try:
+                fmu.freeLibrary()
+            except Exception:
+                pass
+            raise FMUCallError("fmi2Instantiate", 3, self._log_tail() or str(exc)) from exc
+        self._fmu = fmu
+        f = fmu._functions
+        self._comp = fmu.component
+        self._f_get = f["fmi2GetReal"]
+        self._f_set = f["fmi2SetReal"]
+        self._f_step = f["fmi2DoStep"]
+        self._f_getstate = f.get("fmi2GetFMUstate")
+        self._f_setstate = f.get("fmi2SetFMUstate")
+        self._f_freestate = f.get("fmi2FreeFMUstate")
+
+    def _raw(self, name: str, *args) -> int:
+        """Call an FMI function without fmpy's exception wrapper; returns the status."""
+        return self._fmu._functions[name](*args)
+
+    def _log_tail(self) -> str:
+        return " | ".join(m for _, m in list(self._log)[-3:])
+
+    def _check(self, fn: str, status: int):
+        if status > _OK_MAX:
+            raise FMUCallError(fn, status, self._log_tail())
+
+    def _set_named(self, values: Mapping[str, float]):
+        if not values:
+            return
+        vs = [self._vars[n] for n in values]
+        vr = (ctypes.c_uint * len(vs))(*[v.valueReference for v in vs])
+        val = (ctypes.c_double * len(vs))(*[float(values[n]) for n in values])
+        self._check("fmi2SetReal", self._f_set(self._comp, vr, len(vs), val))
+
+    def _p_overrides(self, p) -> dict[str, float]:
+        if not self.param_map or not isinstance(p, Mapping):
+            return {}
+        return {fname: float(np.asarray(p[key])) for key, fname in self.param_map.items() if key in p}
+
+    def _initialize(self, x0, overrides):
+        """(Re-)initialise: parameters, start values, initialisation mode."""
+        md = self.model_description
+        tol = md.defaultExperiment.tolerance if md.defaultExperiment is not None else None
+        self._check("fmi2SetupExperiment", self._raw("fmi2SetupExperiment", self._comp, tol is not None, tol or 0.0, self.start_time, False, 0.0))
+        self._set_named(self.parameters)
+        if overrides:
+            self._set_named(overrides)
+        if x0 is not None:
+            self._bs[:] = x0
+            self._check("fmi2SetReal", self._f_set(self._comp, self._vr_set, self.n, self._ps))
+        self._check("fmi2EnterInitializationMode", self._raw("fmi2EnterInitializationMode", self._comp))
+        self._check("fmi2ExitInitializationMode", self._raw("fmi2ExitInitializationMode", self._comp))
+
+    def _reinit(self, x0, overrides):
+        self._check("fmi2Reset", self._raw("fmi2Reset", self._comp))
+        self._initialize(x0, overrides)
+
+    def _read_state(self) -> np.ndarray:
+        self._check("fmi2GetReal", self._f_get(self._comp, self._vr_x, self.n, self._px))
+        return self._bx.copy()
+
+    def _get_state(self):
+        st = ctypes.c_void_p()
+        self._check("fmi2GetFMUstate", self._f_getstate(self._comp, ctypes.byref(st)))
+        return st
+
+    def _free_state(self, st):
+        if st is not None and st.value:
+            self._f_freestate(self._comp, ctypes.byref(st))
+
+    def _recover(self):
+        """After a failure that rewinding could not undo: a fresh instance at the live state."""
+        try:
+            self._fmu.fmi2FreeInstance(self._comp)
+        except Exception:
+            pass
+        try:
+            self._fmu.freeLibrary()
+        except Exception:
+            pass
+        self._fmu = None
+        self._instantiate()
+        self._initialize(self._x_init, None)
+        self._live_dirty = True  # the live state is re-seeded on the next advance()
+
+    def _substeps(self, dt: float) -> tuple[int, float]:
+        if self.step_size is None or dt <= self.step_size:
+            return 1, dt
+        k = int(math.ceil(dt / self.step_size - 1e-12))
+        return k, dt / k
+
+    def _ensure_open(self):
+        if self._closed or self._fmu is None:
+            raise FMUError("the FMU has been closed")
+
+    # -------------------------------------------------------- the rollout
+    def _run(self, x0, H: int, dt: float, p, control: Callable[[int, np.ndarray, Any], tuple[np.ndarray, Any]], c0):
+        """Shared core of ``step`` and ``rollout``; returns (xs, cs_list, us, ok)."""
+        self._ensure_open()
+        x0 = np.asarray(x0, dtype=np.float64).reshape(self.n)
+        xs = np.full((H + 1, self.n), np.nan)
+        us = np.full((H, self.m), np.nan)
+        xs[0] = x0
+        cs = [c0]
+        nsub, h = self._substeps(float(dt))
+        overrides = self._p_overrides(p)
+        live_ok = all(_live_settable(self._vars[n]) for n in overrides)
+        comp, f_set, f_get, f_step = self._comp, self._f_set, self._f_get, self._f_step
+        vr_u, vr_x, pu, px, bu, bx = self._vr_u, self._vr_x, self._pu, self._px, self._bu, self._bx
+        m, n = self.m, self.n
+        saved = None
+        ok = True
+        self.last_error = None
+        try:
+            if self.mode == "rewind":
+                saved = self._get_state()
+            if self.mode == "rewind" and self.state_setting == "live" and live_ok:
+                t = self._t
+                if overrides:
+                    self._set_named(overrides)
+                self._bs[:] = x0
+                self._check("fmi2SetReal", f_set(comp, self._vr_set, n, self._ps))
+            else:
+                self._live_dirty = self.mode != "rewind"
+                self._reinit(x0, overrides)
+                t = self.start_time
+            c = c0
+            x = x0
+            for k in range(H):
+                u, c = control(k, x, c)
+                bu[:] = u
+                us[k] = bu
+                cs.append(c)
+                st = f_set(comp, vr_u, m, pu)
+                if st > _OK_MAX:
+                    raise FMUCallError("fmi2SetReal", st, self._log_tail())
+                for _ in range(nsub):
+                    st = f_step(comp, t, h, 0)
+                    if st > _OK_MAX:
+                        raise FMUCallError("fmi2DoStep", st, self._log_tail())
+                    t += h
+                st = f_get(comp, vr_x, n, px)
+                if st > _OK_MAX:
+                    raise FMUCallError("fmi2GetReal", st, self._log_tail())
+                xs[k + 1] = bx
+                x = xs[k + 1]
+        except FMUCallError as exc:
+            ok = False
+            self.last_error = str(exc)
+            while len(cs) < H + 1:
+                cs.append(cs[-1])
+        finally:
+            if saved is not None:
+                try:
+                    self._check("fmi2SetFMUstate", self._f_setstate(comp, saved))
+                except FMUCallError as exc:
+                    ok = False
+                    self.last_error = (self.last_error or "") + f"; rewind failed: {exc}"
+                    self._free_state(saved)
+                    saved = None
+                    self._recover()
+                finally:
+                    if saved is not None:
+                        self._free_state(saved)
+            elif not ok:
+                try:
+                    self._recover()
+                except FMUError as exc:
+                    self.last_error = (self.last_error or "") + f"; recovery failed: {exc}"
+        self.last_ok = ok
+        return xs, cs, us, ok
+
+    def step(self, x, u, dt, p=None) -> np.ndarray:
+        """The state after holding ``u`` for ``dt`` from ``x`` (numpy).
+
+        Leaves the live FMU state untouched in rewind mode. On an FMU failure
+        returns a NaN vector and sets ``last_ok = False`` / ``last_error``.
+        """
+        u = np.asarray(u, dtype=np.float64)
+        xs, _, _, _ = self._run(x, 1, dt, p, lambda k, x_, c: (u, c), ())
+        return xs[1]
+
+    def rollout(self, x0, backup, c0, horizon_steps: int, dt, p=None) -> Trajectory:
+        """Closed-loop rollout of the JAX ``backup`` on the FMU (see the module docstring).
+
+        ``backup(x, c, p) -> (u, c')`` is jitted once per backup object and
+        called per step on the host. Returns numpy ``xs (H+1, n)``, ``cs``
+        (stacked pytree), ``us (H, m)`` and ``ok`` (a Python bool).
+        """
+        H = int(horizon_steps)
+        if c0 is None and hasattr(backup, "initial_state"):
+            c0 = backup.initial_state()
+        bk = jitted_backup(backup)
+        pd = _to_device_tree(p)
+
+        def control(k, x, c):
+            u, c2 = bk(x, c, pd)
+            return np.asarray(u), c2
+
+        xs, cs, us, ok = self._run(x0, H, dt, p, control, c0)
+        return Trajectory(xs=xs, cs=_stack_trees(cs), us=us, ok=bool(ok))
+
+    # ---------------------------------------------------------- the plant
+    @property
+    def x(self) -> np.ndarray:
+        """The live state (numpy copy)."""
+        return self._x_live.copy()
+
+    state = x
+
+    @property
+    def time(self) -> float:
+        """The live simulation time."""
+        return self._t
+
+    def advance(self, u, dt) -> np.ndarray:
+        """Hold ``u`` for ``dt`` on the live state; returns the new state. Raises FMUCallError."""
+        self._ensure_open()
+        if self._live_dirty:
+            self._reseed_live()
+        self._bu[:] = np.asarray(u, dtype=np.float64).reshape(self.m)
+        self._check("fmi2SetReal", self._f_set(self._comp, self._vr_u, self.m, self._pu))
+        nsub, h = self._substeps(float(dt))
+        t = self._t
+        for _ in range(nsub):
+            st = self._f_step(self._comp, t, h, 1)
+            if st > _OK_MAX:
+                raise FMUCallError("fmi2DoStep", st, self._log_tail())
+            t += h
+        self._t = self._t + float(dt)
+        self._x_live = self._read_state()
+        return self._x_live.copy()
+
+    def _reseed_live(self):
+        x_live, t_live = self._x_live, self._t
+        saved_start = self.start_time
+        self.start_time = t_live
+        try:
+            self._reinit(x_live, None)
+        finally:
+            self.start_time = saved_start
+        self._live_dirty = False
+
+    def reset(self, x0=None) -> np.ndarray:
+        """Re-initialise the live FMU (time ``start_time``) at ``x0`` (default: the initial ``x0``)."""
+        self._ensure_open()
+        x = self._x_init if x0 is None else np.asarray(x0, dtype=np.float64).reshape(self.n)
+        self._reinit(x, None)
+        self._t = self.start_time
+        self._live_dirty = False
+        self._x_live = self._read_state()
+        return self._x_live.copy()
+
+    def read_outputs(self) -> dict[str, float]:
+        """The current values of the ``outputs`` variables."""
+        self._ensure_open()
+        if not self.output_names:
+            return {}
+        self._check("fmi2GetReal", self._f_get(self._comp, self._vr_o, len(self.output_names), self._po))
+        return dict(zip(self.output_names, self._bo.tolist()))
+
+    def get(self, names: Sequence[str]) -> np.ndarray:
+        """Read any Real variables by name."""
+        self._ensure_open()
+        vs = []
+        for nme in names:
+            v = self._vars.get(nme)
+            if v is None:
+                raise FMUVariableError(f"no variable named {nme!r}. Available: {_describe_vars(self.model_description)}")
+            vs.append(v)
+        vr = (ctypes.c_uint * len(vs))(*[v.valueReference for v in vs])
+        out = np.zeros(len(vs))
+        self._check("fmi2GetReal", self._f_get(self._comp, vr, len(vs), out.ctypes.data_as(_c_double_p)))
+        return out
+
+    # ------------------------------------------------ FMU state snapshots
+    def snapshot(self) -> FMUSnapshot:
+        """Serialise the live FMU state (needs canSerializeFMUstate)."""
+        self._ensure_open()
+        if not (self._can_rewind and self._can_serialize):
+            raise FMUKindError(f"{self.path.name}: the FMU cannot serialise its state")
+        st = self._get_state()
+        try:
+            data = self._fmu.serializeFMUstate(st)
+        except Exception as exc:
+            raise FMUCallError("fmi2SerializeFMUstate", 3, self._log_tail() or str(exc)) from exc
+        finally:
+            self._free_state(st)
+        return FMUSnapshot(time=self._t, x=self._x_live.copy(), data=bytes(data))
+
+    def restore(self, snap: FMUSnapshot) -> np.ndarray:
+        """Restore a :meth:`snapshot` (possibly taken from another instance of the same FMU)."""
+        self._ensure_open()
+        if not (self._can_rewind and self._can_serialize):
+            raise FMUKindError(f"{self.path.name}: the FMU cannot serialise its state")
+        try:
+            st = self._fmu.deSerializeFMUstate(snap.data)
+        except Exception as exc:
+            raise FMUCallError("fmi2DeSerializeFMUstate", 3, self._log_tail() or str(exc)) from exc
+        try:
+            self._check("fmi2SetFMUstate", self._f_setstate(self._comp, st))
+        finally:
+            self._free_state(st)
+        self._t = snap.time
+        self._live_dirty = False
+        self._x_live = self._read_state()
+        return self._x_live.copy()
+
+    # ------------------------------------------------------------ closing
+    def close(self) -> None:
+        """Terminate and free the FMU instance and remove its extracted files. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        fmu, self._fmu = self._fmu, None
+        if fmu is not None:
+            try:
+                fmu.fmi2Terminate(fmu.component)
+            except Exception:
+                pass
+            try:
+                fmu.fmi2FreeInstance(fmu.component)
+            except Exception:
+                pass
+            try:
+                fmu.freeLibrary()
+            except Exception:
+                pass
+        if self._unzipdir:
+            shutil.rmtree(self._unzipdir, ignore_errors=True)
+            self._unzipdir = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def __repr__(self) -> str:
+        return (
+            f"FMUPropagator({self.path.name!r}, mode={self.mode!r}, state_setting={self.state_setting!r}, "
+            f"state={self.state_names}, inputs={self.input_names})"
+        )
+
+
+class FMUPlant(FMUPropagator):
+    """The same FMU wrapper, named for its use as the truth model of a simulation.
+
+    Use ``advance(u, dt)``, ``reset(x0)``, ``x``/``time``, ``snapshot()``/
+    ``restore()``, ``close()`` (or ``with FMUPlant(...) as plant:``). Keep the
+    plant and a reinit-mode propagator in separate instances.
+    """
