@@ -1,0 +1,173 @@
+"""Pure-JAX dual active-set QP solver (Goldfarb–Idnani) for a diagonal Hessian.
+
+Method (Goldfarb & Idnani 1983, the algorithm inside ``quadprog``):
+
+* substitute ``y = sqrt(P) z`` so the Hessian is the identity; every row and
+  bound becomes a unit-norm half-space ``n_i · y >= d_i``;
+* start at the unconstrained minimiser ``y = -q / sqrt(P)`` with an empty
+  active set (always dual feasible);
+* repeatedly pick the most violated half-space ``p`` and move along the
+  primal direction ``J2 J2ᵀ n_p`` (projection onto the null space of the
+  active normals) while the dual multipliers change by ``-R⁻¹ J1ᵀ n_p``;
+  a full step adds ``p``, a partial step drops the active constraint whose
+  multiplier reaches zero first;
+* if ``n_p`` lies in the span of the active normals and no multiplier can
+  decrease, the problem is primal infeasible (no dual step direction).
+
+``N = J R`` (QR of the active normals) is kept up to date with Givens
+rotations; all loops over ``nz`` are unrolled (``nz`` is static and small),
+the outer loop is a ``lax.while_loop`` over fixed-shape state with masks, so
+the solver is jittable, vmappable and usable inside ``lax.scan``.  The active
+set stays linearly independent by construction, so duplicate or dependent
+rows are handled (a dependent row is either already satisfied or forces a
+drop / an infeasibility certificate).  Bounds are ordinary constraints here.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import rta_service._x64  # noqa: F401
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from rta_service import status as st
+from rta_service.qp.types import QPSolution
+from rta_service.qp.verify import row_scale, verify
+
+_DEP_TOL = 1e-20  # |J2ᵀ n_p|² below this: n_p is in the span of the active normals
+_R_TOL = 1e-12  # dual direction components below this are treated as zero
+_ACTIVE_TOL = 1e-7  # residual tolerance (verify's scale) used for QPSolution.active
+
+
+@functools.partial(jax.jit, static_argnames=("max_iter", "tol"))
+def solve_qp_jax(P, q, A, b, lb, ub, *, max_iter: int = 50, tol: float = 1e-9) -> QPSolution:
+    """Solve ``min ½zᵀdiag(P)z + qᵀz  s.t.  A z >= b, lb <= z <= ub`` exactly (active set).
+
+    Pure JAX, float64; jittable, vmappable, usable inside ``lax.scan``.
+    ``tol`` is the violation tolerance on unit-normalised rows in the scaled
+    space (relative to ``1 + |d|``); ``max_iter`` caps active-set changes
+    (adds + drops + the final optimality check).
+    """
+    f64 = jnp.float64
+    P = jnp.asarray(P, f64)
+    q = jnp.asarray(q, f64)
+    nz = q.shape[-1]
+    A = jnp.asarray(A, f64).reshape(-1, nz)
+    b = jnp.asarray(b, f64).reshape(-1)
+    lb = jnp.asarray(lb, f64)
+    ub = jnp.asarray(ub, f64)
+    p = A.shape[0]
+    m = p + 2 * nz
+
+    finite = (
+        jnp.all(jnp.isfinite(P)) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(A))
+        & ~jnp.any(jnp.isnan(b)) & ~jnp.any(jnp.isnan(lb)) & ~jnp.any(jnp.isnan(ub))
+    )
+    p_pos = jnp.all(P > 0)
+    Ps = jnp.where(jnp.isfinite(P) & (P > 0), P, 1.0)
+    qs = jnp.where(jnp.isfinite(q), q, 0.0)
+    As = jnp.where(jnp.isfinite(A), A, 0.0)
+    eye = jnp.eye(nz, dtype=f64)
+    C = jnp.concatenate([As, eye, -eye], axis=0)
+    d = jnp.concatenate([b, lb, -ub])
+    d = jnp.where(jnp.isnan(d), -jnp.inf, d)
+
+    sq = jnp.sqrt(Ps)
+    Ct = C / sq[None, :]
+    nrm = jnp.sqrt(jnp.sum(Ct * Ct, axis=1))
+    zero_row = nrm == 0
+    bad_row = (d == jnp.inf) | (zero_row & (d > 0))  # 0 >= d > 0, or A z >= +inf
+    enabled = (d > -jnp.inf) & ~zero_row
+    pre_infeasible = jnp.any(bad_row) | jnp.any(lb > ub)
+    snrm = jnp.where(zero_row, 1.0, nrm)
+    N = Ct / snrm[:, None]
+    dn = jnp.where(enabled, d / snrm, 0.0)
+    dscale = 1.0 + jnp.abs(dn)
+    x0 = -qs / sq
+
+    rowid = jnp.arange(m)
+    start_done = ~finite | ~p_pos | pre_infeasible
+    start_status = jnp.where(
+        ~finite, st.NONFINITE, jnp.where(~p_pos, st.SOLVER_FAILED, jnp.where(pre_infeasible, st.INFEASIBLE, st.OK))
+    ).astype(jnp.int32)
+
+    init = dict(
+        it=jnp.int32(0),
+        x=x0,
+        Np=jnp.zeros((m, nz), f64),  # rows: pseudo-inverse of the active normals (zero for inactive)
+        act=jnp.zeros((m,), bool),
+        u=jnp.zeros((m,), f64),
+        pidx=jnp.int32(-1),
+        done=start_done,
+        status=start_status,
+    )
+
+    def cond(s):
+        return (~s["done"]) & (s["it"] < max_iter)
+
+    def body(s):
+        x, Np, act, u = s["x"], s["Np"], s["act"], s["u"]
+        sraw = N @ x - dn
+        score = jnp.where(enabled & ~act, sraw / dscale, jnp.inf)
+        kmin = jnp.argmin(score).astype(jnp.int32)
+        need_pick = s["pidx"] < 0
+        optimal = need_pick & (score[kmin] >= -tol)
+        pidx = jnp.where(need_pick, kmin, s["pidx"])
+        e_p = rowid == pidx
+
+        n_p = N[pidx]
+        s_p = sraw[pidx]
+        r = Np @ n_p  # dual direction (zero off the active set)
+        z = n_p - r @ N  # primal direction: n_p projected off the active normals
+        zz = z @ z
+        dep = zz <= _DEP_TOL
+        t2 = jnp.where(dep, jnp.inf, jnp.maximum(-s_p, 0.0) / jnp.where(dep, 1.0, zz))
+        cand = act & (r > _R_TOL)
+        ratio = jnp.where(cand, jnp.maximum(u, 0.0) / jnp.where(cand, r, 1.0), jnp.inf)
+        k = jnp.argmin(ratio).astype(jnp.int32)
+        t1 = ratio[k]
+        t = jnp.minimum(t1, t2)
+        infeas = (~optimal) & jnp.isinf(t)
+        move = ~(optimal | infeas)
+        do_add = move & (t2 <= t1)
+        do_drop = move & (t1 < t2)
+        tt = jnp.where(move, t, 0.0)
+
+        x = x + jnp.where(dep, 0.0, tt) * z
+        u = jnp.where(act | e_p, u - tt * r + jnp.where(e_p, tt, 0.0), 0.0)
+        e_k = rowid == k
+        # add p:  N+ <- N+ + (e_p - r) wᵀ with w = z/|z|²
+        w = z / jnp.where(dep, 1.0, zz)
+        # drop k: N+_i <- N+_i - (N+_i·g / g·g) g with g = N+_k (row k becomes 0)
+        g = Np[k]
+        gg = g @ g
+        coef = (Np @ g) / jnp.where(gg > 0, gg, 1.0)
+        coef = jnp.where(e_k, 1.0, coef)
+        a_vec = jnp.where(do_add, e_p.astype(f64) - r, jnp.where(do_drop, -coef, 0.0))
+        b_vec = jnp.where(do_add, w, g)
+        Np = Np + a_vec[:, None] * b_vec[None, :]
+        act = jnp.where(do_add, act | e_p, jnp.where(do_drop, act & ~e_k, act))
+        u = jnp.where(do_drop & e_k, 0.0, u)
+        status = jnp.where(optimal, st.OK, jnp.where(infeas, st.INFEASIBLE, s["status"])).astype(jnp.int32)
+        return dict(
+            it=s["it"] + 1, x=x, Np=Np, act=act, u=u,
+            pidx=jnp.where(do_add | optimal | infeas, -1, pidx).astype(jnp.int32),
+            done=optimal | infeas, status=status,
+        )
+
+    out = lax.while_loop(cond, body, init)
+    zsol = out["x"] / sq
+    status = jnp.where(out["done"] | start_done, out["status"], st.SOLVER_FAILED)
+    status = jnp.where(finite, status, st.NONFINITE)
+    z_fin = jnp.all(jnp.isfinite(zsol))
+    status = jnp.where((status == st.OK) & ~z_fin, st.NONFINITE, status)
+    ok_v = verify(zsol, As, b, lb, ub)
+    status = jnp.where((status == st.OK) & ~ok_v, st.VERIFY_FAILED, status).astype(jnp.int32)
+
+    slot_pos = (out["act"] & (out["u"] > 0))[:p]
+    zf = jnp.where(jnp.isfinite(zsol), zsol, 0.0)
+    near = jnp.abs(As @ zf - b) <= _ACTIVE_TOL * row_scale(As, b, zf, jnp)
+    active = slot_pos | (near & (b > -jnp.inf))
+    return QPSolution(z=zsol, status=status, active=active, iterations=out["it"].astype(jnp.int32))

@@ -1,0 +1,341 @@
+"""QP layer: both backends against quadprog, infeasibility, non-finite data, jit/vmap/scan."""
+
+import numpy as np
+import pytest
+
+import rta_service._x64  # noqa: F401
+import jax
+import jax.numpy as jnp
+
+quadprog = pytest.importorskip("quadprog")
+
+from rta_service import status as st
+from rta_service.qp import OSQPSolver, QPSolution, solve_qp, solve_qp_jax, verify
+
+SHAPES = [(1, 0), (1, 3), (2, 0), (2, 5), (3, 6), (3, 10), (3, 16), (4, 8), (5, 12),
+          (5, 30), (6, 20), (7, 4), (8, 15), (8, 30), (3, 1), (4, 25), (6, 2), (2, 30),
+          (7, 18), (1, 12)]
+PER_SHAPE = 55  # 20 shapes x 55 = 1100 problems of each kind
+
+
+def _feasible_batch(rng, nz, p, n):
+    """Random feasible problems: rows built around a feasible point z0, with
+    disabled rows, infinite bounds, duplicate / scaled-duplicate rows and many
+    rows tight at z0 (degenerate)."""
+    P = rng.uniform(0.1, 10.0, (n, nz))
+    q = rng.normal(0, 3.0, (n, nz))
+    A = rng.normal(size=(n, p, nz))
+    z0 = rng.normal(0, 1.0, (n, nz))
+    lb = z0 - rng.uniform(0.05, 2.0, (n, nz))
+    ub = z0 + rng.uniform(0.05, 2.0, (n, nz))
+    lb[rng.random((n, nz)) < 0.3] = -np.inf
+    ub[rng.random((n, nz)) < 0.3] = np.inf
+    slack = rng.exponential(0.5, (n, p)) * (rng.random((n, p)) > 0.2)  # 20% tight at z0
+    b = np.einsum("kij,kj->ki", A, z0) - slack
+    if p >= 2:
+        for k in range(n):
+            if rng.random() < 0.4:  # duplicate row, or positively scaled copy
+                i, j = rng.choice(p, 2, replace=False)
+                c = rng.choice([1.0, rng.uniform(0.1, 5.0)])
+                A[k, j] = c * A[k, i]
+                b[k, j] = c * b[k, i]
+    b[rng.random((n, p)) < 0.1] = -np.inf
+    return P, q, A, b, lb, ub
+
+
+def _infeasible_batch(rng, nz, p, n):
+    """Random infeasible problems (certificate built in): lb > ub, a row
+    contradicting the box, a row pair a·z >= c, -a·z >= -c + δ, or a Farkas
+    combination -(Σλ_i a_i)·z >= -Σλ_i b_i + δ; δ in [1e-3, 1]."""
+    P, q, A, b, lb, ub = _feasible_batch(rng, nz, max(p, 1), n)
+    p = A.shape[1]
+    for k in range(n):
+        kind = rng.integers(4) if p >= 2 else rng.integers(2)
+        delta = 10 ** rng.uniform(-3, 0)
+        if kind == 0:
+            j = rng.integers(nz)
+            lb[k, j], ub[k, j] = (ub[k, j] if np.isfinite(ub[k, j]) else 1.0) + delta, lb[k, j] if np.isfinite(lb[k, j]) else 1.0
+            if not lb[k, j] > ub[k, j]:
+                lb[k, j] = ub[k, j] + delta
+        elif kind == 1:
+            lo = np.where(np.isfinite(lb[k]), lb[k], -3.0)
+            hi = np.where(np.isfinite(ub[k]), ub[k], 3.0)
+            lb[k], ub[k] = lo, hi
+            a = A[k, 0]
+            b[k, 0] = np.sum(np.maximum(a * lo, a * hi)) + delta
+        elif kind == 2:
+            i, j = rng.choice(p, 2, replace=False)
+            b[k, i] = A[k, i] @ rng.normal(size=nz)
+            A[k, j] = -A[k, i]
+            b[k, j] = -b[k, i] + delta
+        else:
+            kk = min(p - 1, rng.integers(1, nz + 2))
+            idx = rng.choice(p, kk + 1, replace=False)
+            lam = rng.uniform(0.2, 2.0, kk)
+            b[k, idx[:kk]] = np.where(np.isfinite(b[k, idx[:kk]]), b[k, idx[:kk]], 0.0)
+            A[k, idx[kk]] = -(lam @ A[k, idx[:kk]])
+            b[k, idx[kk]] = -(lam @ b[k, idx[:kk]]) + delta
+    return P, q, A, b, lb, ub
+
+
+def _quadprog(P, q, A, b, lb, ub):
+    nz = q.shape[0]
+    rows = [A[np.isfinite(b)]]
+    rhs = [b[np.isfinite(b)]]
+    fl, fu = np.isfinite(lb), np.isfinite(ub)
+    rows += [np.eye(nz)[fl], -np.eye(nz)[fu]]
+    rhs += [lb[fl], -ub[fu]]
+    C = np.concatenate(rows, axis=0)
+    d = np.concatenate(rhs)
+    # quadprog can stumble on exactly duplicated rows: give it each half-space once
+    nrm = np.linalg.norm(C, axis=1, keepdims=True)
+    key = np.round(np.concatenate([C / nrm, d[:, None] / nrm], axis=1), 12)
+    _, keep = np.unique(key, axis=0, return_index=True)
+    C, d = C[np.sort(keep)], d[np.sort(keep)]
+    if C.shape[0] == 0:
+        return -q / P
+    return quadprog.solve_qp(np.diag(P), -q, C.T.copy(), d, 0)[0]
+
+
+def _kkt_optimal(z, P, q, A, b, lb, ub, tol=1e-6):
+    """Independent optimality certificate (for the rare degenerate problems
+    quadprog refuses): z feasible and P z + q = Σ λ_i c_i over the constraints
+    tight at z with λ >= 0 (non-negative least squares), which for a convex QP
+    is sufficient."""
+    from scipy.optimize import nnls
+
+    nz = q.shape[0]
+    C = np.concatenate([A[np.isfinite(b)], np.eye(nz)[np.isfinite(lb)], -np.eye(nz)[np.isfinite(ub)]])
+    d = np.concatenate([b[np.isfinite(b)], lb[np.isfinite(lb)], -ub[np.isfinite(ub)]])
+    tight = np.abs(C @ z - d) <= 1e-8 * (1 + np.abs(d) + np.abs(C) @ np.abs(z))
+    g = P * z + q
+    if not tight.any():
+        return np.linalg.norm(g) <= tol
+    _, res = nnls(C[tight].T, g)
+    return bool(verify(z, A, b, lb, ub)) and res <= tol * (1 + np.linalg.norm(g))
+
+
+def _reference(prob):
+    try:
+        return _quadprog(*prob)
+    except ValueError:  # degenerate problem quadprog cannot handle
+        return None
+
+
+_vsolve = jax.jit(jax.vmap(solve_qp_jax))
+
+
+def _close(z, zr):
+    return np.all(np.abs(z - zr) <= 1e-6 * (1.0 + np.abs(zr)))
+
+
+def test_jax_and_osqp_match_quadprog_on_feasible_problems():
+    rng = np.random.default_rng(12345)
+    n_checked = n_kkt = 0
+    for nz, p in SHAPES:
+        data = _feasible_batch(rng, nz, p, PER_SHAPE)
+        sol = _vsolve(*data)
+        z, status = np.asarray(sol.z), np.asarray(sol.status)
+        osqp = OSQPSolver(nz, p)
+        for k in range(PER_SHAPE):
+            prob = [x[k] for x in data]
+            zr = _reference(prob)
+            assert status[k] == st.OK, (nz, p, k, status[k])
+            assert verify(z[k], prob[2], prob[3], prob[4], prob[5])
+            so = osqp.solve(*prob)
+            assert so.status == st.OK, (nz, p, k, so.status)
+            assert verify(so.z, prob[2], prob[3], prob[4], prob[5])
+            if zr is None:
+                n_kkt += 1
+                assert _kkt_optimal(z[k], *prob), (nz, p, k)
+                zr = z[k]
+            assert _close(z[k], zr), (nz, p, k, z[k], zr)
+            assert _close(so.z, zr), (nz, p, k, so.z, zr)
+            n_checked += 1
+    assert n_checked >= 1000
+    assert n_kkt <= 10  # quadprog itself is the reference for all but a few
+
+
+def test_infeasible_problems_are_always_detected():
+    rng = np.random.default_rng(54321)
+    n_checked = 0
+    for nz, p in SHAPES:
+        data = _infeasible_batch(rng, nz, p, PER_SHAPE)
+        p = data[2].shape[1]
+        status = np.asarray(_vsolve(*data).status)
+        assert np.all(status == st.INFEASIBLE), (nz, p, np.bincount(status))
+        osqp = OSQPSolver(nz, p)
+        for k in range(PER_SHAPE):
+            prob = [x[k] for x in data]
+            with pytest.raises(ValueError):
+                _quadprog(*prob)  # the reference agrees there is no solution
+            so = osqp.solve(*prob)
+            assert so.status == st.INFEASIBLE, (nz, p, k, so.status)
+            n_checked += 1
+    assert n_checked >= 1000
+
+
+def _small():
+    P = np.array([1.0, 2.0, 1.0])
+    q = np.array([-3.0, 1.0, 0.5])
+    A = np.array([[-1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, -1.0, 1.0], [1.0, 0.0, 1.0]])
+    b = np.array([-1.0, 0.2, -np.inf, 0.1])
+    lb = np.array([-1.0, -np.inf, -0.3])
+    ub = np.array([np.inf, 0.5, 0.3])
+    return P, q, A, b, lb, ub
+
+
+def test_small_problem_fields():
+    prob = _small()
+    sol = solve_qp_jax(*prob)
+    assert isinstance(sol, QPSolution)
+    assert sol.z.shape == (3,) and sol.z.dtype == jnp.float64
+    assert sol.status.dtype == jnp.int32 and int(sol.status) == st.OK
+    assert sol.active.shape == (4,) and sol.active.dtype == jnp.bool_
+    assert sol.iterations.dtype == jnp.int32 and int(sol.iterations) >= 1
+    zr = _quadprog(*prob)
+    np.testing.assert_allclose(np.asarray(sol.z), zr, atol=1e-9)
+    res = prob[2] @ zr - prob[3]
+    np.testing.assert_array_equal(np.asarray(sol.active), np.abs(res) < 1e-7)
+    assert bool(np.asarray(sol.active)[0])  # z0 = 1 is the upper row bound
+    assert not bool(np.asarray(sol.active)[2])  # disabled row
+
+
+@pytest.mark.parametrize("field,where", [("q", 1), ("A", (0, 2)), ("P", 0), ("b", 1), ("lb", 0), ("ub", 2)])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_nonfinite_inputs(field, where, bad):
+    names = ["P", "q", "A", "b", "lb", "ub"]
+    prob = [x.copy() for x in _small()]
+    i = names.index(field)
+    prob[i][where] = bad
+    if field in ("b", "lb", "ub") and np.isinf(bad):
+        # ±inf there means "no bound"; +inf in b/lb is an impossible bound
+        expected = {("b", 1): st.INFEASIBLE, ("lb", 0): st.INFEASIBLE, ("ub", 2): st.OK}[(field, where)]
+    else:
+        expected = st.NONFINITE
+    assert int(solve_qp_jax(*prob).status) == expected
+    assert int(solve_qp(*prob, backend="osqp").status) == expected
+
+
+def test_nonpositive_hessian_is_refused():
+    prob = list(_small())
+    prob[0] = np.array([1.0, 0.0, 1.0])
+    assert int(solve_qp_jax(*prob).status) == st.SOLVER_FAILED
+    assert int(solve_qp(*prob, backend="osqp").status) == st.SOLVER_FAILED
+
+
+def test_iteration_cap_is_solver_failed():
+    prob = _small()
+    full = solve_qp_jax(*prob)
+    assert int(full.iterations) >= 3
+    capped = solve_qp_jax(*prob, max_iter=1)
+    assert int(capped.status) == st.SOLVER_FAILED
+    assert int(capped.iterations) == 1
+    s = OSQPSolver(3, 4, max_iter=2, polishing=False)
+    assert int(s.solve(*prob).status) == st.SOLVER_FAILED
+
+
+def test_unconstrained_and_no_rows():
+    P = np.array([2.0, 4.0])
+    q = np.array([1.0, -2.0])
+    A = np.zeros((0, 2))
+    b = np.zeros(0)
+    inf = np.full(2, np.inf)
+    sol = solve_qp_jax(P, q, A, b, -inf, inf)
+    assert int(sol.status) == st.OK and sol.active.shape == (0,)
+    np.testing.assert_allclose(np.asarray(sol.z), -q / P)
+    so = solve_qp(P, q, A, b, -inf, inf, backend="osqp")
+    assert so.status == st.OK
+    np.testing.assert_allclose(so.z, -q / P, atol=1e-7)
+
+
+def test_zero_row():
+    P, q = np.ones(2), np.zeros(2)
+    A = np.zeros((1, 2))
+    box = np.full(2, 5.0)
+    assert int(solve_qp_jax(P, q, A, np.array([-1.0]), -box, box).status) == st.OK  # 0 >= -1
+    assert int(solve_qp_jax(P, q, A, np.array([1.0]), -box, box).status) == st.INFEASIBLE  # 0 >= 1
+
+
+def test_equal_bounds_and_duplicated_active_rows():
+    P = np.ones(3)
+    q = np.array([1.0, 1.0, 1.0])
+    A = np.array([[1.0, 1.0, 0.0]] * 4 + [[2.0, 2.0, 0.0]])
+    b = np.array([1.0] * 4 + [2.0])
+    lb = np.array([0.25, -np.inf, 0.5])
+    ub = np.array([0.25, np.inf, 0.5])
+    sol = solve_qp_jax(P, q, A, b, lb, ub)
+    assert int(sol.status) == st.OK
+    np.testing.assert_allclose(np.asarray(sol.z), [0.25, 0.75, 0.5], atol=1e-12)
+    assert np.asarray(sol.active).all()
+
+
+def test_verify():
+    A = np.array([[1.0, 1.0]])
+    b = np.array([1.0])
+    lb, ub = np.array([0.0, -np.inf]), np.array([np.inf, 2.0])
+    assert verify(np.array([0.5, 0.5]), A, b, lb, ub)
+    assert not verify(np.array([0.5, 0.4]), A, b, lb, ub)
+    assert not verify(np.array([-1e-3, 1.1]), A, b, lb, ub)
+    assert not verify(np.array([0.0, 2.1]), A, b, lb, ub)
+    assert not verify(np.array([np.nan, 1.0]), A, b, lb, ub)
+    assert verify(np.array([0.5, 0.5 - 1e-9]), A, b, lb, ub)  # within tolerance
+    assert bool(jax.jit(verify)(jnp.array([0.5, 0.5]), A, b, lb, ub))
+    assert not bool(jax.jit(verify)(jnp.array([0.5, 0.4]), A, b, lb, ub))
+
+
+def test_jit_vmap_scan():
+    prob = [jnp.asarray(x) for x in _small()]
+    ref = solve_qp_jax(*prob)
+
+    @jax.jit
+    def run(q0):
+        def step(c, dq):
+            s = solve_qp_jax(prob[0], q0 + dq, *prob[2:])
+            return c + s.z, s.status
+        return jax.lax.scan(step, jnp.zeros(3), jnp.zeros((7, 3)))
+
+    tot, stats = run(prob[1])
+    np.testing.assert_allclose(np.asarray(tot), 7 * np.asarray(ref.z), rtol=1e-12)
+    assert np.all(np.asarray(stats) == st.OK)
+    batch = [jnp.stack([x] * 4) for x in prob]
+    bq = batch[1].at[2, 0].set(jnp.nan)
+    vs = jax.jit(jax.vmap(lambda *a: solve_qp(*a, backend="jax")))(batch[0], bq, *batch[2:])
+    np.testing.assert_array_equal(np.asarray(vs.status), [0, 0, st.NONFINITE, 0])
+    np.testing.assert_allclose(np.asarray(vs.z)[3], np.asarray(ref.z), atol=1e-14)
+
+
+def test_osqp_inside_jit_and_vmap():
+    prob = _small()
+    ref = _quadprog(*prob)
+    f = jax.jit(lambda *a: solve_qp(*a, backend="osqp"))
+    sol = f(*prob)
+    assert int(sol.status) == st.OK
+    np.testing.assert_allclose(np.asarray(sol.z), ref, atol=1e-7)
+    batch = [np.stack([x] * 3) for x in prob]
+    vs = jax.jit(jax.vmap(lambda *a: solve_qp(*a, backend="osqp")))(*batch)
+    assert np.all(np.asarray(vs.status) == st.OK)
+    np.testing.assert_allclose(np.asarray(vs.z), np.stack([ref] * 3), atol=1e-7)
+
+
+def test_osqp_warm_start_reuses_setup_and_is_quiet(capfd):
+    rng = np.random.default_rng(7)
+    nz, p = 3, 10
+    data = _feasible_batch(rng, nz, p, 20)
+    s = OSQPSolver(nz, p)
+    for k in range(20):
+        prob = [x[k] for x in data]
+        out = s.solve(*prob)
+        assert out.status == st.OK
+        np.testing.assert_allclose(out.z, _quadprog(*prob), atol=1e-6)
+        if k == 0:
+            first = s._solver
+    assert s._solver is first  # one setup, numeric updates afterwards
+    assert capfd.readouterr().out == ""
+    assert solve_qp(*_small(), backend="osqp").status == st.OK
+    assert capfd.readouterr().out == ""
+
+
+def test_unknown_backend():
+    with pytest.raises(ValueError):
+        solve_qp(*_small(), backend="cvxpy")
