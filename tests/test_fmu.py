@@ -1,0 +1,441 @@
+"""FMU plant: build, validation, exactness, rewind, serialisation, generic FMUs, errors."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+import zipfile
+
+import numpy as np
+import pytest
+
+scipy_linalg = pytest.importorskip("scipy.linalg")
+pytest.importorskip("fmpy")
+
+import jax.numpy as jnp  # noqa: E402
+
+from rta_service.backup import BackupController  # noqa: E402
+from rta_service.fmu import (  # noqa: E402
+    CWH_INPUTS,
+    CWH_STATE,
+    FMUCallError,
+    FMUError,
+    FMUFormatError,
+    FMUKindError,
+    FMUNotFoundError,
+    FMUPlant,
+    FMUPlatformError,
+    FMUPropagator,
+    FMUVariableError,
+    build_fmu,
+)
+from rta_service.propagators import Propagator  # noqa: E402
+
+M, N = 12.0, 0.001027
+X0 = np.array([-726.02371369, 468.57059501, -276.955184, 0.3, -0.2, 0.1])
+
+
+def cwh_ab(m=M, n=N):
+    A = np.zeros((6, 6))
+    A[0:3, 3:6] = np.eye(3)
+    A[3, 0] = 3 * n * n
+    A[3, 4] = 2 * n
+    A[4, 3] = -2 * n
+    A[5, 2] = -n * n
+    B = np.zeros((6, 3))
+    B[3:6, :] = np.eye(3) / m
+    return A, B
+
+
+def exact_zoh(A, B, dt):
+    n, k = B.shape
+    aug = np.zeros((n + k, n + k))
+    aug[:n, :n] = A
+    aug[:n, n:] = B
+    E = scipy_linalg.expm(aug * dt)
+    return E[:n, :n], E[:n, n:]
+
+
+def lqr_gain(m=M, n=N):
+    A, B = cwh_ab(m, n)
+    R = 1000.0 * np.eye(3)
+    P = scipy_linalg.solve_continuous_are(A, B, np.eye(6), R)
+    return np.linalg.solve(R, B.T @ P)
+
+
+K = lqr_gain()
+K_J = jnp.asarray(K)
+LQR = BackupController.stateless(lambda x, p: jnp.clip(-K_J @ x, -1.0, 1.0), name="stop-lqr")
+
+
+def rel_err(a, b):
+    return float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))))
+
+
+@pytest.fixture(scope="session")
+def fmu_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fmus")
+    build_fmu(d, model="cwh")
+    build_fmu(d, model="msd")
+    return d
+
+
+@pytest.fixture(scope="session")
+def cwh_path(fmu_dir):
+    return fmu_dir / "cwh.fmu"
+
+
+@pytest.fixture(scope="session")
+def msd_path(fmu_dir):
+    return fmu_dir / "msd.fmu"
+
+
+@pytest.fixture
+def cwh(cwh_path):
+    with FMUPropagator(cwh_path, state=CWH_STATE, inputs=CWH_INPUTS, parameters={"m": M, "n": N}, x0=X0) as p:
+        yield p
+
+
+# ------------------------------------------------------------------- build
+def test_build_validates_and_caches(fmu_dir, cwh_path, msd_path):
+    from fmpy.validation import validate_fmu
+
+    assert validate_fmu(str(cwh_path)) == []
+    assert validate_fmu(str(msd_path)) == []
+    names = zipfile.ZipFile(cwh_path).namelist()
+    assert "modelDescription.xml" in names and "sources/cwh.c" in names
+    assert any(n.startswith("binaries/") and n.endswith("cwh.so") for n in names)
+    mtime = cwh_path.stat().st_mtime_ns
+    assert build_fmu(fmu_dir, model="cwh") == cwh_path
+    assert cwh_path.stat().st_mtime_ns == mtime  # cached
+
+
+def test_build_rebuilds_when_sources_change(tmp_path, monkeypatch):
+    from rta_service.fmu.build import source_dir
+
+    src = tmp_path / "src"
+    shutil.copytree(source_dir("cwh"), src / "cwh")
+    monkeypatch.setenv("RTA_SERVICE_FMU_SOURCES", str(src))
+    out = tmp_path / "out"
+    p = build_fmu(out)
+    first = zipfile.ZipFile(p).read("sources/rta_service_fingerprint.txt")
+    assert zipfile.ZipFile(build_fmu(out)).read("sources/rta_service_fingerprint.txt") == first
+    with open(src / "cwh" / "cwh.c", "a") as f:
+        f.write("\n/* changed */\n")
+    assert zipfile.ZipFile(build_fmu(out)).read("sources/rta_service_fingerprint.txt") != first
+
+
+def test_cli_build(tmp_path, capsys):
+    from rta_service.cli import main
+
+    assert main(["fmu", "build", "--out", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.strip() == str(tmp_path / "cwh.fmu")
+
+
+# -------------------------------------------------------------- exactness
+def test_single_steps_match_exact_discretisation(cwh):
+    assert isinstance(cwh, Propagator) and cwh.is_jax is False
+    assert cwh.mode == "rewind" and cwh.state_setting == "live"
+    Ad, Bd = exact_zoh(*cwh_ab(), 1.0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        x = rng.uniform(-1000, 1000, 6) * np.r_[1, 1, 1, 1e-3, 1e-3, 1e-3]
+        u = rng.uniform(-1, 1, 3)
+        assert rel_err(cwh.step(x, u, 1.0, None), Ad @ x + Bd @ u) <= 1e-9
+    # another step size uses a fresh discretisation
+    Ad7, Bd7 = exact_zoh(*cwh_ab(), 7.5)
+    assert rel_err(cwh.step(X0, [0.2, -0.1, 0.5], 7.5, None), Ad7 @ X0 + Bd7 @ [0.2, -0.1, 0.5]) <= 1e-9
+
+
+def test_rollout_matches_exact_closed_loop(cwh):
+    Ad, Bd = exact_zoh(*cwh_ab(), 1.0)
+    tr = cwh.rollout(X0, LQR, LQR.initial_state(), 100, 1.0, None)
+    assert tr.ok is True
+    assert tr.xs.shape == (101, 6) and tr.us.shape == (100, 3)
+    assert np.array_equal(tr.xs[0], X0)
+    x = X0.copy()
+    ref = [x]
+    for k in range(100):
+        u = np.clip(-K @ x, -1, 1)
+        assert np.allclose(tr.us[k], u, rtol=1e-9, atol=1e-12)
+        x = Ad @ x + Bd @ u
+        ref.append(x)
+    assert rel_err(tr.xs, np.array(ref)) <= 1e-9
+    # the dynamics alone, with the applied controls
+    xr = X0.copy()
+    for k in range(100):
+        xr = Ad @ xr + Bd @ tr.us[k]
+    assert rel_err(tr.xs[-1], xr) <= 1e-9
+
+
+def test_stateful_backup_states_are_stacked(cwh):
+    counter = BackupController(lambda x, c, p: (jnp.zeros(3), c + 1), init=jnp.asarray(0), name="count")
+    tr = cwh.rollout(X0, counter, counter.initial_state(), 10, 1.0, None)
+    assert tr.ok
+    assert np.array_equal(np.asarray(tr.cs), np.arange(11))
+
+
+def test_substeps(cwh_path):
+    Ad, Bd = exact_zoh(*cwh_ab(), 1.0)
+    with FMUPropagator(cwh_path, state=CWH_STATE, inputs=CWH_INPUTS, step_size=0.1) as p:
+        assert rel_err(p.step(X0, [1, 0, 0], 1.0), Ad @ X0 + Bd @ [1, 0, 0]) <= 1e-9
+
+
+# --------------------------------------------------------------- rewinding
+def _all_reals(p):
+    names = [v.name for v in p.model_description.modelVariables if v.type == "Real"]
+    return p.get(names)
+
+
+def test_rollout_leaves_fmu_untouched_bit_exact(cwh_path):
+    kw = dict(state=CWH_STATE, inputs=CWH_INPUTS, parameters={"m": M}, x0=X0)
+    with FMUPlant(cwh_path, **kw) as a, FMUPlant(cwh_path, **kw) as b:
+        for k in range(3):
+            a.advance([0.1 * k, -0.2, 0.3], 1.0)
+            b.advance([0.1 * k, -0.2, 0.3], 1.0)
+        before = _all_reals(a)
+        t_before = a.time
+        tr = a.rollout(X0 * 0.5, LQR, (), 100, 1.0, {"ignored": 1.0})
+        assert tr.ok
+        a.step(X0 * 0.25, [1, 1, 1], 3.0)
+        after = _all_reals(a)
+        assert np.array_equal(before, after)  # every variable, bit for bit
+        assert a.time == t_before
+        assert np.array_equal(a.advance([0.5, 0.5, -0.5], 1.0), b.advance([0.5, 0.5, -0.5], 1.0))
+        assert np.array_equal(_all_reals(a), _all_reals(b))
+
+
+def test_snapshot_serialise_restore(cwh_path):
+    kw = dict(state=CWH_STATE, inputs=CWH_INPUTS, x0=X0)
+    with FMUPlant(cwh_path, **kw) as a, FMUPlant(cwh_path, **kw) as b:
+        a.advance([0.3, 0.0, 0.0], 1.0)
+        snap = a.snapshot()
+        assert isinstance(snap.data, bytes) and len(snap.data) > 0
+        ref = [a.advance([0.0, 0.1, 0.0], 1.0) for _ in range(5)]
+        a.restore(snap)
+        assert np.array_equal(a.x, snap.x) and a.time == snap.time
+        again = [a.advance([0.0, 0.1, 0.0], 1.0) for _ in range(5)]
+        assert np.array_equal(np.array(ref), np.array(again))
+        b.restore(snap)  # into another instance
+        other = [b.advance([0.0, 0.1, 0.0], 1.0) for _ in range(5)]
+        assert np.array_equal(np.array(ref), np.array(other))
+        from rta_service.fmu import FMUSnapshot
+
+        with pytest.raises(FMUCallError):
+            a.restore(FMUSnapshot(time=0.0, x=X0, data=b"\x00" * 7))
+        # the failed restore leaves the instance usable
+        assert np.all(np.isfinite(a.advance([0, 0, 0], 1.0)))
+
+
+def test_plant_reset_and_close(cwh_path):
+    p = FMUPlant(cwh_path, state=CWH_STATE, inputs=CWH_INPUTS, x0=X0)
+    p.advance([1, 1, 1], 10.0)
+    assert not np.array_equal(p.x, X0)
+    assert np.array_equal(p.reset(), X0) and p.time == 0.0
+    assert np.array_equal(p.reset(X0 * 2), X0 * 2)
+    p.close()
+    p.close()  # idempotent
+    with pytest.raises(FMUError):
+        p.advance([0, 0, 0], 1.0)
+
+
+# ------------------------------------------------------------- parameters
+def test_mass_override(cwh_path):
+    Ad12, Bd12 = exact_zoh(*cwh_ab(m=12.0), 1.0)
+    Ad13, Bd13 = exact_zoh(*cwh_ab(m=13.2), 1.0)
+    u = np.array([1.0, -0.5, 0.25])
+    with FMUPropagator(cwh_path, state=CWH_STATE, inputs=CWH_INPUTS, parameters={"m": 13.2}, param_map={"mass": "m"}) as p:
+        x13 = p.step(X0, u, 1.0, None)
+        assert rel_err(x13, Ad13 @ X0 + Bd13 @ u) <= 1e-9
+        assert not np.allclose(x13, Ad12 @ X0 + Bd12 @ u, rtol=0, atol=1e-6)
+        # a per-call override through p (undone by the rewind)
+        x12 = p.step(X0, u, 1.0, {"mass": 12.0})
+        assert rel_err(x12, Ad12 @ X0 + Bd12 @ u) <= 1e-9
+        assert p.get(["m"])[0] == 13.2
+        tr = p.rollout(X0, LQR, (), 20, 1.0, None)
+        xr = X0.copy()
+        for k in range(20):
+            xr = Ad13 @ xr + Bd13 @ tr.us[k]
+        assert rel_err(tr.xs[-1], xr) <= 1e-9
+
+
+# ---------------------------------------------------------------- failures
+def test_failure_during_rollout_returns_not_ok(cwh):
+    bad = BackupController(
+        lambda x, c, p: (jnp.where(c >= 4, jnp.nan, 0.0) * jnp.ones(3), c + 1), init=jnp.asarray(0), name="nan-after-4"
+    )
+    live = cwh.x
+    tr = cwh.rollout(X0, bad, bad.initial_state(), 10, 1.0, None)
+    assert tr.ok is False and "fmi2DoStep" in cwh.last_error
+    assert np.all(np.isfinite(tr.xs[:5])) and np.all(np.isnan(tr.xs[5:]))
+    assert tr.xs.shape == (11, 6) and np.asarray(tr.cs).shape == (11,)
+    assert np.array_equal(cwh.x, live) and np.array_equal(cwh.get(CWH_STATE), live)
+    again = cwh.rollout(X0, LQR, (), 10, 1.0, None)  # the next call retries
+    assert again.ok and np.all(np.isfinite(again.xs))
+    assert np.isnan(cwh.step(X0, [np.nan, 0, 0], 1.0)).all() and cwh.last_ok is False
+
+
+# ----------------------------------------------------------- generic FMUs
+def test_second_fmu_reinit_mode(msd_path):
+    kw = dict(
+        state=["mass.s", "mass.v"],
+        inputs=["f"],
+        parameters={"mass.m": 2.0, "spring.c": 3.0, "damper.d": 0.4},
+    )
+    A = np.array([[0.0, 1.0], [-3.0 / 2.0, -0.4 / 2.0]])
+    B = np.array([[0.0], [1.0 / 2.0]])
+    Ad, Bd = exact_zoh(A, B, 0.5)
+    with FMUPropagator(msd_path, **kw) as p:
+        assert p.mode == "reinit" and p.state_setting == "reinit"
+        assert p.setter_names == ["mass.s_start", "mass.v_start"]
+        x = np.array([0.7, -0.2])
+        assert np.allclose(p.step(x, [0.3], 0.5), Ad @ x + Bd @ [0.3], rtol=0, atol=1e-10)
+        back = BackupController.stateless(lambda x, p: -1.0 * x[1:2], name="damp")
+        tr = p.rollout(x, back, (), 20, 0.5, None)
+        assert tr.ok
+        xr = x.copy()
+        for k in range(20):
+            xr = Ad @ xr + Bd @ tr.us[k]
+        assert np.allclose(tr.xs[-1], xr, rtol=0, atol=1e-9)
+        # as a plant: the live state survives reinit-mode rollouts
+        s1 = p.advance([0.0], 0.5)
+        p.rollout(x, back, (), 5, 0.5, None)
+        s2 = p.advance([0.0], 0.5)
+    with FMUPlant(msd_path, **kw) as q:
+        assert np.allclose(q.advance([0.0], 0.5), s1, atol=1e-12)
+        assert np.allclose(q.advance([0.0], 0.5), s2, atol=1e-12)
+    with pytest.raises(FMUKindError):
+        FMUPropagator(msd_path, mode="rewind", **kw)
+
+
+def test_third_party_pythonfmu(tmp_path):
+    pytest.importorskip("pythonfmu")
+    src = tmp_path / "Lag.py"
+    src.write_text(
+        textwrap.dedent(
+            '''
+            from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
+
+            class Lag(Fmi2Slave):
+                """tau dy/dt = u - y, explicit Euler over the step."""
+
+                def __init__(self, **kwargs):
+                    super().__init__(**kwargs)
+                    self.u = 0.0
+                    self.y = 0.0
+                    self.y_start = 0.0
+                    self.tau = 2.0
+                    self.register_variable(Real("u", causality=Fmi2Causality.input))
+                    self.register_variable(Real("y", causality=Fmi2Causality.output))
+                    self.register_variable(Real("y_start", causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable))
+                    self.register_variable(Real("tau", causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable))
+
+                def exit_initialization_mode(self):
+                    self.y = self.y_start
+
+                def do_step(self, current_time, step_size):
+                    self.y += step_size * (self.u - self.y) / self.tau
+                    return True
+            '''
+        )
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "pythonfmu", "build", "-f", str(src), "-d", str(tmp_path)], capture_output=True, text=True
+    )
+    if proc.returncode != 0:
+        pytest.skip(f"pythonfmu build failed: {proc.stderr[-500:]}")
+    with FMUPropagator(tmp_path / "Lag.fmu", state=["y"], inputs=["u"], parameters={"tau": 4.0}) as p:
+        assert p.mode == "reinit" and p.setter_names == ["y_start"]
+        assert p.step([1.0], [3.0], 0.5)[0] == pytest.approx(1.25, abs=1e-14)
+        zero = BackupController.stateless(lambda x, p: jnp.zeros(1), name="zero")
+        tr = p.rollout([2.0], zero, (), 4, 1.0, None)
+        assert tr.ok and np.allclose(tr.xs[:, 0], 2.0 * 0.75 ** np.arange(5))
+        with pytest.raises(FMUVariableError, match="y_start"):
+            FMUPropagator(tmp_path / "Lag.fmu", state=["w"], inputs=["u"])
+
+
+# ------------------------------------------------------------------ errors
+def test_missing_file(tmp_path):
+    with pytest.raises(FMUNotFoundError):
+        FMUPropagator(tmp_path / "nope.fmu", state=CWH_STATE, inputs=CWH_INPUTS)
+
+
+def test_random_bytes(tmp_path):
+    f = tmp_path / "junk.fmu"
+    f.write_bytes(os.urandom(4096))
+    with pytest.raises(FMUFormatError, match="not a zip"):
+        FMUPropagator(f, state=CWH_STATE, inputs=CWH_INPUTS)
+
+
+def _rezip(src, dst, drop=(), replace=None):
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.namelist():
+            if any(item.startswith(d) for d in drop):
+                continue
+            data = zin.read(item)
+            if replace and item in replace:
+                data = replace[item](data)
+            zout.writestr(item, data)
+    return dst
+
+
+def test_zip_without_model_description(cwh_path, tmp_path):
+    f = _rezip(cwh_path, tmp_path / "nomd.fmu", drop=("modelDescription.xml",))
+    with pytest.raises(FMUFormatError, match="modelDescription"):
+        FMUPropagator(f, state=CWH_STATE, inputs=CWH_INPUTS)
+
+
+def test_missing_binary(cwh_path, tmp_path):
+    f = _rezip(cwh_path, tmp_path / "nobin.fmu", drop=("binaries/",))
+    with pytest.raises(FMUPlatformError, match="no binary"):
+        FMUPropagator(f, state=CWH_STATE, inputs=CWH_INPUTS)
+
+
+def test_model_exchange_only(cwh_path, tmp_path):
+    import re
+
+    def to_me(data):
+        s = data.decode()
+        s = re.sub(r"<CoSimulation.*?</CoSimulation>", '<ModelExchange modelIdentifier="cwh"/>', s, flags=re.S)
+        return s.encode()
+
+    f = _rezip(cwh_path, tmp_path / "me.fmu", replace={"modelDescription.xml": to_me})
+    with pytest.raises(FMUKindError, match="co-simulation"):
+        FMUPropagator(f, state=CWH_STATE, inputs=CWH_INPUTS)
+
+
+def test_broken_model_description(cwh_path, tmp_path):
+    f = _rezip(cwh_path, tmp_path / "bad.fmu", replace={"modelDescription.xml": lambda d: b"<not xml"})
+    with pytest.raises(FMUFormatError):
+        FMUPropagator(f, state=CWH_STATE, inputs=CWH_INPUTS)
+
+
+def test_wrong_variable_names(cwh_path):
+    with pytest.raises(FMUVariableError) as ei:
+        FMUPropagator(cwh_path, state=["x", "y", "z", "vx", "vy", "speed"], inputs=CWH_INPUTS)
+    msg = str(ei.value)
+    assert "'speed'" in msg and "vz" in msg and "Fx" in msg  # lists the available names
+    with pytest.raises(FMUVariableError, match="thrust"):
+        FMUPropagator(cwh_path, state=CWH_STATE, inputs=["thrust"])
+    with pytest.raises(FMUVariableError, match="mass"):
+        FMUPropagator(cwh_path, state=CWH_STATE, inputs=CWH_INPUTS, parameters={"mass": 3.0})
+    with pytest.raises(FMUVariableError, match="input"):
+        FMUPropagator(cwh_path, state=CWH_STATE, inputs=["x", "y", "z"])  # outputs are not inputs
+
+
+def test_bad_parameter_value_raises_at_load(cwh_path):
+    with pytest.raises(FMUCallError, match="m must be positive"):
+        FMUPropagator(cwh_path, state=CWH_STATE, inputs=CWH_INPUTS, parameters={"m": -1.0})
+
+
+def test_unknown_guid_fails_at_instantiate(cwh_path, tmp_path):
+    f = _rezip(
+        cwh_path,
+        tmp_path / "guid.fmu",
+        replace={"modelDescription.xml": lambda d: d.replace(b"{6f1c3a52-5d0e-4b8e-9a51-c3a2e7d10001}", b"{00000000-0000-0000-0000-000000000000}")},
+    )
+    with pytest.raises(FMUCallError, match="fmi2Instantiate"):
+        FMUPropagator(f, state=CWH_STATE, inputs=CWH_INPUTS)
