@@ -607,9 +607,57 @@ class FMUPropagator:
         Leaves the live FMU state untouched in rewind mode. On an FMU failure
         returns a NaN vector and sets ``last_ok = False`` / ``last_error``.
         """
+        if self.mode == "rewind" and self.state_setting == "live" and not self._p_overrides(p) and not self._closed:
+            return self._step_fast(x, u, float(dt))
         u = np.asarray(u, dtype=np.float64)
         xs, _, _, _ = self._run(x, 1, dt, p, lambda k, x_, c: (u, c), ())
         return xs[1]
+
+    def _step_fast(self, x, u, dt: float) -> np.ndarray:
+        """``step`` for rewind mode with live setters: a handful of raw FMI calls."""
+        comp = self._comp
+        self._bs[:] = x
+        self._bu[:] = u
+        nsub, h = self._substeps(dt)
+        st = ctypes.c_void_p()
+        status = self._f_getstate(comp, ctypes.byref(st))
+        if status > _OK_MAX:
+            self.last_ok, self.last_error = False, str(FMUCallError("fmi2GetFMUstate", status, self._log_tail()))
+            return np.full(self.n, np.nan)
+        out = None
+        err = None
+        try:
+            status = self._f_set(comp, self._vr_set, self.n, self._ps)
+            if status > _OK_MAX:
+                err = ("fmi2SetReal", status)
+            else:
+                status = self._f_set(comp, self._vr_u, self.m, self._pu)
+                if status > _OK_MAX:
+                    err = ("fmi2SetReal", status)
+            t = self._t
+            for _ in range(nsub if err is None else 0):
+                status = self._f_step(comp, t, h, 0)
+                if status > _OK_MAX:
+                    err = ("fmi2DoStep", status)
+                    break
+                t += h
+            if err is None:
+                status = self._f_get(comp, self._vr_x, self.n, self._px)
+                if status > _OK_MAX:
+                    err = ("fmi2GetReal", status)
+                else:
+                    out = self._bx.copy()
+        finally:
+            rs = self._f_setstate(comp, st)
+            self._f_freestate(comp, ctypes.byref(st))
+        if rs > _OK_MAX:
+            err = err or ("fmi2SetFMUstate", rs)
+            self._recover()
+        if err is not None:
+            self.last_ok, self.last_error = False, str(FMUCallError(err[0], err[1], self._log_tail()))
+            return np.full(self.n, np.nan)
+        self.last_ok, self.last_error = True, None
+        return out
 
     def rollout(self, x0, backup, c0, horizon_steps: int, dt, p=None) -> Trajectory:
         """Closed-loop rollout of the JAX ``backup`` on the FMU (see the module docstring).
