@@ -1,0 +1,457 @@
+"""End-to-end tests of ``rta-service serve`` / ``router``: real processes, real Zenoh, loopback only.
+
+Every process started here is stopped (SIGTERM, then SIGKILL if it hangs);
+ports are free ports chosen by the test.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from rta_service.client import RTAClient, RTARequestError, RTATimeout, RTAUnavailable
+from rta_service.service import protocol as P
+from rta_service.service.demo import FAULT_TRIGGER, make_scenario
+
+DEMO = "rta_service.service.demo:make_scenario"
+READY_TIMEOUT = 90.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ep(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+class Proc:
+    """A CLI subprocess whose stdout is collected by a thread."""
+
+    def __init__(self, args: list[str], log_dir):
+        self.args = args
+        self.lines: list[str] = []
+        self._cv = threading.Condition()
+        self.err_path = os.path.join(str(log_dir), f"proc-{os.getpid()}-{id(self)}.err")
+        self._err = open(self.err_path, "w")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
+        self.p = subprocess.Popen([sys.executable, "-m", "rta_service.cli", *args], stdout=subprocess.PIPE,
+                                  stderr=self._err, text=True, env=env)
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self):
+        for line in self.p.stdout:
+            with self._cv:
+                self.lines.append(line.rstrip("\n"))
+                self._cv.notify_all()
+
+    def wait_line(self, prefix: str, timeout: float = READY_TIMEOUT) -> str:
+        end = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                for line in self.lines:
+                    if line.startswith(prefix):
+                        return line
+                if self.p.poll() is not None and not self._t.is_alive():
+                    raise AssertionError(f"{self.args} exited rc={self.p.returncode}: {self.stderr()}")
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f"{self.args}: no {prefix!r} line in {timeout} s; stderr: {self.stderr()}")
+                self._cv.wait(min(left, 0.2))
+
+    def stderr(self) -> str:
+        self._err.flush()
+        with open(self.err_path) as fh:
+            return fh.read()[-3000:]
+
+    def stop(self, sig=signal.SIGTERM, timeout: float = 20.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+            try:
+                self.p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(10)
+        self._t.join(5)
+        self._err.close()
+        return self.p.returncode
+
+
+def serve(tmp, port, *extra, scenario=DEMO) -> Proc:
+    return Proc(["serve", "--scenario", scenario, "--listen", ep(port), *extra], tmp)
+
+
+@pytest.fixture(scope="module")
+def logdir(tmp_path_factory):
+    return tmp_path_factory.mktemp("svc-logs")
+
+
+@pytest.fixture(scope="module")
+def asif_service(logdir):
+    """The demo scenario with the core library's ExplicitASIF (3 agents)."""
+    port = free_port()
+    proc = serve(logdir, port)
+    client = RTAClient(connect=[ep(port)], timeout=2.0)
+    try:
+        client.wait_ready(READY_TIMEOUT)
+        proc.wait_line("READY")
+        yield proc, client
+    finally:
+        client.close()
+        rc = proc.stop()
+        assert rc == 0, proc.stderr()
+        assert "STOPPED" in proc.lines
+
+
+@pytest.fixture(scope="module")
+def demo_service(logdir):
+    """The numpy demo filter (latching, fault injection), service name 'demo', short deadline."""
+    port = free_port()
+    proc = serve(logdir, port, "--name", "demo", "--filter-kind", "demo", "--deadline", "0.3",
+                 "--watchdog-period", "0.05")
+    client = RTAClient(connect=[ep(port)], service="demo", timeout=2.0)
+    try:
+        client.wait_ready(READY_TIMEOUT)
+        yield proc, client
+    finally:
+        client.close()
+        rc = proc.stop()
+        assert rc == 0, proc.stderr()
+
+
+@pytest.fixture
+def demo(demo_service):
+    proc, client = demo_service
+    client.reset()
+    return client
+
+
+@pytest.fixture
+def asif(asif_service):
+    proc, client = asif_service
+    client.reset()
+    return client
+
+
+SC = make_scenario()
+
+
+# ---------------------------------------------------------------- request / reply
+def test_request_reply_fields_and_intervention(asif):
+    x = SC.initial_state()
+    r = asif.filter("agent1", x, [0.5, 0.0], SC.dt, t=0.0)
+    assert set(r.raw) == set(P.REPLY_FIELDS) and r.raw["v"] == 1 and r.seq == 0
+    np.testing.assert_allclose(r.u, [0.5, 0.0])
+    assert not r.intervening and r.status == "ok" and r.fallback is None and r.latency_us > 0
+    assert r.values["wall"] == pytest.approx(10.0)
+    x2 = x.copy()
+    x2[0] = 9.9  # 0.1 from the wall: ux <= alpha*h = 0.2
+    r = asif.filter("agent1", x2, [1.0, 0.0], SC.dt, t=0.1)
+    assert r.intervening and r.u[0] == pytest.approx(0.2, abs=1e-6) and "wall" in r.active
+
+
+def test_msgpack_encoding(asif_service):
+    proc, c0 = asif_service
+    c0.reset()
+    port = int(proc.args[proc.args.index("--listen") + 1].rsplit(":", 1)[1])
+    with RTAClient(connect=[ep(port)], encoding="msgpack", timeout=2.0) as c:
+        c.wait_ready(10)
+        r = c.filter("agent2", SC.initial_state(), [0.3, 0.1], SC.dt, t=0.0)
+        assert set(r.raw) == set(P.REPLY_FIELDS)
+        np.testing.assert_allclose(r.u, [0.3, 0.1])
+        with pytest.raises(RTARequestError) as ei:
+            c.filter("agent2", SC.initial_state()[:3], [0.3, 0.1], SC.dt, t=1.0)
+        assert ei.value.code == P.E_LENGTH
+
+
+def test_status(asif):
+    asif.filter("agent3", SC.initial_state(), [0.1, 0.1], SC.dt, t=0.0)
+    st = asif.status()
+    assert st["protocol_version"] == P.PROTOCOL_VERSION and st["scenario"] == "demo_plane"
+    assert st["agents"] == ["agent1", "agent2", "agent3"] and st["uptime_s"] > 0
+    c = st["counters"]["agent3"]
+    for k in ("requests", "interventions", "fallbacks", "errors"):
+        assert k in c
+    assert c["requests"] >= 1 and c["latency_us"]["p50"] > 0 and c["latency_us"]["p99"] >= c["latency_us"]["p50"]
+
+
+def test_first_request_is_warm(logdir):
+    """Filters are compiled at start-up: the first request is as fast as the rest."""
+    port = free_port()
+    proc = serve(logdir, port, "--agents", "agent1")
+    try:
+        with RTAClient(connect=[ep(port)], timeout=5.0) as c:
+            c.wait_ready(READY_TIMEOUT)
+            x = SC.initial_state()
+            lats = [c.filter("agent1", x, [0.2, 0.0], SC.dt, t=float(k)).latency_us for k in range(30)]
+        assert lats[0] < max(5000.0, 20 * float(np.median(lats[1:]))), lats[:5]
+    finally:
+        assert proc.stop() == 0
+
+
+# ---------------------------------------------------------------- errors
+def raw(c, agent, payload, encoding=None):
+    with pytest.raises(RTARequestError) as ei:
+        c.filter_raw(agent, payload, encoding=encoding)
+    return ei.value.code
+
+
+def test_each_error_code_and_keeps_serving(demo):
+    x = SC.initial_state()
+    good = P.filter_request(5, 1.0, x, [0.1, 0.0], SC.dt)
+
+    def body(**over):
+        m = dict(good)
+        m.update(over)
+        return P.dumps(m)
+
+    codes = {
+        P.E_DECODE: raw(demo, "agent1", b"this is not json"),
+        P.E_ENCODING: raw(demo, "agent1", body(), encoding="application/xml"),
+        P.E_NOT_OBJECT: raw(demo, "agent1", b"[1, 2, 3]"),
+        P.E_VERSION: raw(demo, "agent1", body(v=99)),
+        P.E_MISSING: raw(demo, "agent1", P.dumps({k: v for k, v in good.items() if k != "u_des"})),
+        P.E_TYPE: raw(demo, "agent1", body(seq="five")),
+        P.E_LENGTH: raw(demo, "agent1", body(x=good["x"][:-1])),
+        P.E_NONFINITE: raw(demo, "agent1", body(x=[math.nan] + good["x"][1:])),
+        P.E_DT: raw(demo, "agent1", body(dt=0.0)),
+        P.E_UNKNOWN_AGENT: raw(demo, "deputy9", body()),
+    }
+    assert all(k == v for k, v in codes.items()), codes
+    # sequencing: accept seq 5 @ t=1, then reject going backwards in seq and in t
+    assert demo.filter_raw("agent1", body()).seq == 5
+    assert raw(demo, "agent1", body(seq=4, t=2.0)) == P.E_SEQ
+    assert raw(demo, "agent1", body(seq=6, t=0.5)) == P.E_TIME
+    # an identical retry of the last request is answered (replayed), not rejected
+    assert demo.filter_raw("agent1", body()).seq == 5
+    # a different payload with the same seq is rejected
+    assert raw(demo, "agent1", body(t=1.5)) == P.E_SEQ
+    # still serving, for this agent and the others
+    assert demo.filter_raw("agent1", body(seq=7, t=2.0)).status == "ok"
+    assert demo.filter("agent2", x, [0.1, 0.0], SC.dt, t=0.0).status == "ok"
+    c = demo.status()["counters"]["agent1"]
+    assert c["errors"] >= 11 and c["error_codes"][P.E_SEQ] == 2
+    assert demo.status()["service_errors"][P.E_UNKNOWN_AGENT] >= 1
+
+
+def test_internal_error_gives_flagged_fail_safe(demo):
+    r = demo.filter("agent1", SC.initial_state(), [FAULT_TRIGGER, 0.0], SC.dt, t=0.0)
+    assert r.fallback == P.FALLBACK_INTERNAL and r.status == P.STATUS_FAIL_SAFE and r.intervening
+    np.testing.assert_array_equal(r.u, [0.0, 0.0])
+    assert demo.filter("agent1", SC.initial_state(), [0.1, 0.0], SC.dt, t=1.0).status == "ok"
+
+
+def test_filter_state_survives_between_requests_and_reset(demo):
+    x = SC.initial_state()
+    x[0] = 9.95
+    r = demo.filter("agent1", x, [1.0, 0.0], SC.dt, t=0.0)
+    assert r.intervening and "latched" in r.active
+    r = demo.filter("agent1", SC.initial_state(), [0.1, 0.0], SC.dt, t=1.0)
+    assert not r.intervening and r.active == ("latched",)  # latch kept in the service
+    assert demo.filter("agent2", SC.initial_state(), [0.1, 0.0], SC.dt, t=1.0).active == ()  # per agent
+    demo.reset("agent1")
+    assert demo.filter("agent1", SC.initial_state(), [0.1, 0.0], SC.dt, t=0.0).active == ()
+
+
+def test_no_service_and_timeouts(logdir):
+    with RTAClient(connect=[ep(free_port())], timeout=0.3) as c:
+        with pytest.raises(RTAUnavailable):
+            c.wait_ready(0.5)
+        with pytest.raises((RTAUnavailable, RTATimeout)):
+            c.filter("agent1", SC.initial_state(), [0.0, 0.0], SC.dt, t=0.0)
+
+
+# ---------------------------------------------------------------- streaming and watchdog
+class Collector:
+    def __init__(self):
+        self.items = []
+        self.cv = threading.Condition()
+
+    def __call__(self, r):
+        with self.cv:
+            self.items.append((time.monotonic(), r))
+            self.cv.notify_all()
+
+    def wait_for(self, pred, timeout=5.0):
+        end = time.monotonic() + timeout
+        with self.cv:
+            while True:
+                hits = [r for _, r in self.items if pred(r)]
+                if hits:
+                    return hits
+                if time.monotonic() > end:
+                    raise AssertionError(f"timed out; got {[r.raw for _, r in self.items[-5:]]}")
+                self.cv.wait(0.05)
+
+
+def test_streaming_assembles_parts_and_watchdog(demo):
+    sc = SC
+    got = Collector()
+    demo.subscribe_safe("agent1", got)
+    errors = []
+    demo.subscribe_errors("agent1", lambda code, msg: errors.append(code))
+    demo.status()  # a round trip: our subscriptions are declared at the service
+    x = sc.initial_state()
+    x[0] = 9.9
+    # only agent1's part so far: no full state, the fail-safe is published (flagged)
+    demo.publish_state("agent1", 0.0, x[sc.agent_slices["agent1"]], shared=x[sc.shared_slice])
+    demo.publish_desired("agent1", [1.0, 0.5], sc.dt, t=0.0, seq=1)
+    hit = got.wait_for(lambda r: r.seq == 1)[0]
+    assert hit.status == P.STATUS_FAIL_SAFE and hit.fallback == P.FALLBACK_NO_STATE
+    # the other agents publish their own parts; now desired commands are filtered
+    for a in ("agent2", "agent3"):
+        demo.publish_state(a, 0.0, x[sc.agent_slices[a]])
+    demo.publish_state("agent1", 0.05, x[sc.agent_slices["agent1"]])
+    demo.publish_desired("agent1", [1.0, 0.5], sc.dt, t=0.05, seq=2)
+    hit = got.wait_for(lambda r: r.seq == 2)[0]
+    assert hit.status == "ok" and hit.intervening and hit.u[0] == pytest.approx(0.2) and hit.u[1] == 0.5
+    # malformed stream messages are reported on rta/<svc>/<agent>/error, not fatal
+    demo.publish_desired("agent1", [1.0, 0.5, 3.0], sc.dt, t=0.1, seq=3)
+    # state stops: after the 0.3 s deadline the watchdog publishes the fail-safe repeatedly
+    t_stop = time.monotonic()
+    wd = got.wait_for(lambda r: r.fallback == P.FALLBACK_WATCHDOG and r.seq >= 2, timeout=5.0)
+    time.sleep(0.3)
+    with got.cv:
+        wd = [(t, r) for t, r in got.items if r.fallback == P.FALLBACK_WATCHDOG]
+    assert len(wd) >= 3 and wd[0][0] - t_stop >= 0.25
+    assert all(r.status == P.STATUS_FAIL_SAFE and np.all(r.u == 0) for _, r in wd)
+    assert P.E_LENGTH in errors
+    # fresh state: normal filtering again, and the watchdog stops
+    demo.publish_state("agent1", 1.0, x[sc.agent_slices["agent1"]])
+    demo.publish_desired("agent1", [0.1, 0.0], sc.dt, t=1.0, seq=10)
+    assert got.wait_for(lambda r: r.seq == 10)[0].status == "ok"
+    with got.cv:
+        n0 = len(got.items)
+    time.sleep(0.15)
+    with got.cv:
+        assert not [r for _, r in got.items[n0:] if r.fallback == P.FALLBACK_WATCHDOG]
+    st = demo.status()["counters"]["agent1"]
+    assert st["watchdog"] >= 3 and st["safe_published"] >= 5
+    demo.reset()  # disarms the watchdog
+
+
+# ---------------------------------------------------------------- closed loop
+def run_closed_loop(sc, client, steps, agents=None):
+    """Plant and primary here, one filter request per agent per step; compares to the in-process filters."""
+    agents = list(agents or sc.agents)
+    local = {a: sc.make_filter(a) for a in agents}
+    x = np.asarray(sc.initial_state(), dtype=np.float64)
+    violations = interventions = 0
+    for k in range(steps):
+        t = k * sc.dt
+        u_all = {}
+        for a in agents:
+            u_des = np.asarray(sc.primary(a, x, t), dtype=np.float64)
+            rr = client.filter(a, x, u_des, sc.dt, t=t, seq=k)
+            rl = local[a].filter(x, u_des, sc.dt)
+            assert np.array_equal(rr.u, rl.u), (k, a, rr.u, rl.u)
+            assert rr.intervening == rl.intervening and rr.status == rl.status
+            u_all[a] = rr.u
+            interventions += rr.intervening
+        x = sc.plant_step(x, u_all, sc.dt)
+        violations += sc.violations(x) if hasattr(sc, "violations") else 0
+    return violations, interventions
+
+
+def test_closed_loop_through_service_matches_in_process(asif):
+    violations, interventions = run_closed_loop(SC, asif, 200)
+    assert violations == 0 and interventions > 0
+
+
+def _inspection():
+    try:
+        from rta_service.zoo import get_scenario
+
+        return get_scenario("inspection")
+    except Exception as exc:  # noqa: BLE001
+        pytest.skip(f"zoo inspection scenario not available yet: {exc}")
+
+
+def test_inspection_closed_loop_through_service(logdir):
+    sc = _inspection()
+    port = free_port()
+    proc = serve(logdir, port, scenario="inspection")
+    try:
+        with RTAClient(connect=[ep(port)], timeout=5.0) as c:
+            c.wait_ready(READY_TIMEOUT)
+            violations, _ = run_closed_loop(sc, c, 200)
+        assert violations == 0
+    finally:
+        assert proc.stop() == 0
+
+
+# ---------------------------------------------------------------- router and failover
+def test_failover_between_replicas_through_router(logdir):
+    rport = free_port()
+    router = Proc(["router", "--listen", ep(rport)], logdir)
+    replicas = []
+    try:
+        router.wait_line("READY", 30)
+        for _ in range(2):
+            replicas.append(Proc(["serve", "--scenario", DEMO, "--filter-kind", "demo", "--mode", "client",
+                                  "--connect", ep(rport)], logdir))
+        for p in replicas:
+            p.wait_line("READY")
+        timeout = 0.5
+        with RTAClient(connect=[ep(rport)], mode="client", timeout=timeout, retries=1) as c:
+            c.wait_ready(30)
+            end = time.monotonic() + 10
+            while len(c.status_all(timeout=1.0)) < 2:  # both replicas reachable
+                assert time.monotonic() < end, "second replica never became reachable"
+            x = SC.initial_state()
+            worst = 0.0
+            for k in range(200):
+                if k == 80:
+                    replicas[0].p.kill()  # abrupt: no clean shutdown
+                    replicas[0].p.wait(10)
+                t0 = time.monotonic()
+                r = c.filter("agent1", x, [0.1, 0.0], SC.dt, t=k * SC.dt, seq=k)
+                worst = max(worst, time.monotonic() - t0)
+                assert r.seq == k and r.status == "ok"
+            assert worst < 2 * timeout + 0.5, worst
+            assert len(c.status_all(timeout=1.0)) == 1
+    finally:
+        for p in replicas:
+            p.stop()
+        assert router.stop() == 0
+
+
+# ---------------------------------------------------------------- CLI lifecycle
+def test_sigterm_withdraws_token_and_exits_cleanly(logdir):
+    port = free_port()
+    proc = serve(logdir, port, "--filter-kind", "demo", "--name", "bye")
+    with RTAClient(connect=[ep(port)], service="bye", timeout=1.0) as c:
+        c.wait_ready(READY_TIMEOUT)
+        assert c.alive
+        proc.p.send_signal(signal.SIGINT)
+        end = time.monotonic() + 10
+        while c.alive and time.monotonic() < end:
+            time.sleep(0.02)
+        assert not c.alive
+    assert proc.stop() == 0 and "STOPPED" in proc.lines
+
+
+@pytest.mark.parametrize(
+    "toml,key",
+    [("[filter]\nkind = 'explicit_asif'\nbogus = 1\n", "filter.bogus"),
+     ("[agents]\nnames = ['agent1', 'deputy7']\n", "agents.names[1]"),
+     ("[zenoh]\nconnect = ['localhost']\n", "zenoh.connect[0]")],
+)
+def test_config_errors_fail_at_startup_naming_the_key(logdir, tmp_path, toml, key):
+    f = tmp_path / "bad.toml"
+    f.write_text(toml)
+    r = subprocess.run([sys.executable, "-m", "rta_service.cli", "serve", "--scenario", DEMO, "--config", str(f),
+                        "--listen", ep(free_port())], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and repr(key) in r.stderr, r.stderr

@@ -1,0 +1,141 @@
+"""Pure tests of the service's protocol, config and stream assembly (no Zenoh)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from rta_service.service import config as C
+from rta_service.service import protocol as P
+from rta_service.service.streams import StateAssembler, Watchdog
+
+
+def req(**over):
+    m = {"v": 1, "seq": 3, "t": 0.5, "x": [0.0, 1.0, 2.0], "u_des": [0.1], "dt": 0.1}
+    m.update(over)
+    return m
+
+
+@pytest.mark.parametrize("enc", P.ENCODINGS)
+def test_roundtrip(enc):
+    r = P.decode_filter_request(P.dumps(req(), enc), enc, 3, 1)
+    assert r.seq == 3 and r.t == 0.5 and r.dt == 0.1
+    np.testing.assert_array_equal(r.x, [0, 1, 2])
+
+
+@pytest.mark.parametrize(
+    "payload,code",
+    [
+        (b"", P.E_DECODE),
+        (b"{nope", P.E_DECODE),
+        (b"[1, 2]", P.E_NOT_OBJECT),
+        (b'{"seq": 1}', P.E_MISSING),
+        (P.dumps(req(v=2)), P.E_VERSION),
+        (P.dumps(req(v="1")), P.E_VERSION),
+        (P.dumps({k: v for k, v in req().items() if k != "dt"}), P.E_MISSING),
+        (P.dumps(req(seq="a")), P.E_TYPE),
+        (P.dumps(req(seq=1.5)), P.E_TYPE),
+        (P.dumps(req(x="abc")), P.E_TYPE),
+        (P.dumps(req(x=[0, True, 1])), P.E_TYPE),
+        (P.dumps(req(x=[0, 1])), P.E_LENGTH),
+        (P.dumps(req(u_des=[0, 1])), P.E_LENGTH),
+        (b'{"v":1,"seq":1,"t":0,"x":[0,NaN,1],"u_des":[0],"dt":0.1}', P.E_NONFINITE),
+        (b'{"v":1,"seq":1,"t":0,"x":[0,1,1],"u_des":[Infinity],"dt":0.1}', P.E_NONFINITE),
+        (b'{"v":1,"seq":1,"t":NaN,"x":[0,1,1],"u_des":[0],"dt":0.1}', P.E_NONFINITE),
+        (P.dumps(req(dt=0.0)), P.E_DT),
+        (P.dumps(req(dt=-1.0)), P.E_DT),
+    ],
+)
+def test_request_errors(payload, code):
+    with pytest.raises(P.ProtocolError) as ei:
+        P.decode_filter_request(payload, P.JSON, 3, 1)
+    assert ei.value.code == code
+    assert code in P.ERROR_CODES
+
+
+def test_encodings():
+    assert P.normalize_encoding(None) == P.JSON
+    assert P.normalize_encoding("application/json") == P.JSON
+    assert P.normalize_encoding("zenoh/bytes") == P.JSON
+    assert P.normalize_encoding("application/msgpack") == P.MSGPACK
+    with pytest.raises(P.ProtocolError) as ei:
+        P.normalize_encoding("application/xml")
+    assert ei.value.code == P.E_ENCODING
+
+
+def test_error_payload_roundtrip():
+    for enc in P.ENCODINGS:
+        assert P.parse_error(P.error_payload(P.E_SEQ, "old", enc), enc) == (P.E_SEQ, "old")
+
+
+def test_fail_safe_reply_has_reply_fields():
+    r = P.fail_safe_reply(4, np.zeros(3), P.FALLBACK_WATCHDOG)
+    assert set(r) == set(P.REPLY_FIELDS) and r["fallback"] == "watchdog" and r["intervening"]
+    assert all(math.isfinite(e) for e in r["u"])
+
+
+def test_config_errors_name_the_key(tmp_path):
+    cases = {
+        "[filtr]\nkind='x'\n": "filtr",
+        "[filter]\nkindd='x'\n": "filter.kindd",
+        "[agents]\ndeadline=-1\n": "agents.deadline",
+        "[agents]\ndeadlines={deputy1='fast'}\n": "agents.deadlines.deputy1",
+        "[zenoh]\nmode='router'\n": "zenoh.mode",
+        "[zenoh]\nlisten=['127.0.0.1:7447']\n": "zenoh.listen[0]",
+        "[service]\nname='a/b'\n": "service.name",
+        "[scenario]\nfactory='nocolon'\n": "scenario.factory",
+        "[fail_safe]\nkind='brake'\n": "fail_safe.kind",
+    }
+    for text, key in cases.items():
+        f = tmp_path / "c.toml"
+        f.write_text(text)
+        with pytest.raises(C.ConfigError) as ei:
+            C.load(str(f))
+        assert ei.value.key == key, text
+
+
+def test_config_full(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text(
+        """
+[service]
+name = "svc2"
+[scenario]
+factory = "rta_service.service.demo:make_scenario"
+options = { n_agents = 2 }
+[filter]
+kind = "demo"
+[agents]
+names = ["agent1"]
+deadline = 0.2
+deadlines = { agent1 = 0.1 }
+[zenoh]
+listen = ["tcp/127.0.0.1:9999"]
+"""
+    )
+    cfg = C.load(str(f))
+    assert cfg.name == "svc2" and cfg.scenario.endswith(":make_scenario") and cfg.scenario_options == {"n_agents": 2}
+    assert cfg.deadline_for("agent1") == 0.1 and cfg.zenoh.listen == ["tcp/127.0.0.1:9999"]
+    from rta_service.service.scenario import load_scenario
+
+    sc = load_scenario(cfg.scenario, cfg.scenario_options)
+    assert C.check_against_scenario(cfg, sc) == ["agent1"]
+    cfg.agents = ["agent7"]
+    with pytest.raises(C.ConfigError) as ei:
+        C.check_against_scenario(cfg, sc)
+    assert ei.value.key == "agents.names[0]"
+
+
+def test_assembler_and_watchdog():
+    slices = {"a": slice(0, 2), "b": slice(2, 4)}
+    asm = StateAssembler(5, slices, slice(4, 5), ["a", "b"])
+    asm.update("a", 0.0, np.array([1.0, 2.0]), np.array([9.0]), now=100.0)
+    assert asm.full_state() is None and asm.missing() == ["b"]
+    asm.update("b", 0.0, np.arange(5.0) * 10, None, now=100.0)  # full-length: own slice (and shared) taken
+    np.testing.assert_array_equal(asm.full_state(), [1, 2, 20, 30, 40])
+    assert asm.is_fresh("a", 0.5, now=100.4) and not asm.is_fresh("a", 0.5, now=100.6)
+    seen = []
+    wd = Watchdog(asm, {"a": 0.5, "b": 0.5}, 0.01, lambda ag, age: seen.append(ag))
+    assert wd.check(now=101.0) == []  # nothing armed
+    wd.arm("a")
+    assert wd.check(now=100.2) == [] and wd.check(now=101.0) == ["a"] and seen == ["a"]
