@@ -212,7 +212,8 @@ class RTAClient:
     def status_all(self, timeout: float | None = None) -> list[dict]:
         """The status of every replica that answers."""
         out = []
-        for reply in self.session.get(f"{self.prefix}/status", timeout=self.timeout if timeout is None else timeout):
+        for reply in self.session.get(f"{self.prefix}/status", target=self._zenoh.QueryTarget.ALL, consolidation=self._zenoh.ConsolidationMode.NONE,
+                                      timeout=self.timeout if timeout is None else timeout):
             if reply.ok is not None:
                 out.append(self._decode(reply.ok.payload.to_bytes(), reply.ok.encoding))
         return out

@@ -413,15 +413,21 @@ def test_failover_between_replicas_through_router(logdir):
             x = SC.initial_state()
             worst = 0.0
             for k in range(200):
-                if k == 80:
-                    replicas[0].p.kill()  # abrupt: no clean shutdown
-                    replicas[0].p.wait(10)
+                if k == 80:  # kill the replica that has been answering, abruptly (no clean shutdown)
+                    sts = c.status_all(timeout=1.0)
+                    busiest = max(sts, key=lambda st: st["counters"]["agent1"]["requests"])
+                    assert busiest["counters"]["agent1"]["requests"] > 0
+                    victim = next(p for p in replicas if p.p.pid == busiest["instance"]["pid"])
+                    victim.p.kill()
+                    victim.p.wait(10)
                 t0 = time.monotonic()
                 r = c.filter("agent1", x, [0.1, 0.0], SC.dt, t=k * SC.dt, seq=k)
                 worst = max(worst, time.monotonic() - t0)
                 assert r.seq == k and r.status == "ok"
             assert worst < 2 * timeout + 0.5, worst
-            assert len(c.status_all(timeout=1.0)) == 1
+            left = c.status_all(timeout=1.0)
+            assert len(left) == 1 and left[0]["instance"]["pid"] != victim.p.pid
+            assert left[0]["counters"]["agent1"]["requests"] >= 200 - 80
     finally:
         for p in replicas:
             p.stop()

@@ -13,6 +13,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -298,6 +299,7 @@ class RTAServer:
             "control_dim": self.control_dim,
             "encodings": list(P.ENCODINGS),
             "deadlines": {a: r.deadline for a, r in self.agents.items()},
+            "instance": {"pid": os.getpid(), "zid": None if self._session is None else str(self._session.zid())},
             "uptime_s": 0.0 if self._started is None else time.monotonic() - self._started,
             "counters": {a: r.counters() for a, r in self.agents.items()},
             "service_errors": dict(self.service_errors),
