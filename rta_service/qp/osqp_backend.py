@@ -19,7 +19,6 @@ import osqp
 
 from rta_service import status as st
 from rta_service.qp.types import QPSolution
-from rta_service.qp.verify import row_scale, verify
 
 _S = osqp.SolverStatus
 _STATUS_MAP = {
@@ -92,9 +91,9 @@ class OSQPSolver:
         b = np.asarray(b, np.float64).reshape(p)
         lb = np.asarray(lb, np.float64).reshape(nz)
         ub = np.asarray(ub, np.float64).reshape(nz)
-        if not (np.isfinite(P).all() and np.isfinite(q).all() and np.isfinite(A).all()) or (
-            np.isnan(b).any() or np.isnan(lb).any() or np.isnan(ub).any()
-        ):
+        if not (np.isfinite(P).all() and np.isfinite(q).all() and np.isfinite(A).all()) or np.isnan(
+            np.concatenate([b, lb, ub])
+        ).any():
             return self._fail(st.NONFINITE)
         if not (P > 0).all():
             return self._fail(st.SOLVER_FAILED)
@@ -123,15 +122,23 @@ class OSQPSolver:
                 res = self._run()
                 code = _STATUS_MAP.get(int(res.info.status_val), st.SOLVER_FAILED)
         z = np.array(res.x, dtype=np.float64, copy=True) if res.x is not None else np.full(nz, np.nan)
+        zf = z if np.isfinite(z).all() else np.where(np.isfinite(z), z, 0.0)
+        # lean host-side verify (same criterion as rta_service.qp.verify)
+        Az = A @ zf
+        bfin = np.where(b > -np.inf, np.abs(b), 0.0)
+        scale = 1.0 + bfin + np.abs(A) @ np.abs(zf)
         if code == st.OK:
-            if not np.isfinite(z).all():
+            vt = self.verify_tol
+            if zf is not z:
                 code = st.NONFINITE
-            elif not verify(z, A, b, lb, ub, tol=self.verify_tol):
+            elif not (
+                (Az - b >= -vt * scale).all()
+                and (z >= lb - vt * (1.0 + np.where(lb > -np.inf, np.abs(lb), 0.0))).all()
+                and (z <= ub + vt * (1.0 + np.where(ub < np.inf, np.abs(ub), 0.0))).all()
+            ):
                 code = st.VERIFY_FAILED
-        zf = np.where(np.isfinite(z), z, 0.0)
-        y = np.asarray(res.y, np.float64)[:p] if res.y is not None else np.zeros(p)
-        near = np.abs(A @ zf - b) <= _ACTIVE_TOL * row_scale(A, b, zf)
-        active = ((y < -1e-9) | near) & (b > -np.inf)
+        y = res.y[:p] if res.y is not None else np.zeros(p)
+        active = ((y < -1e-9) | (np.abs(Az - b) <= _ACTIVE_TOL * scale)) & (b > -np.inf)
         return QPSolution(z=z, status=np.int32(code), active=active, iterations=np.int32(res.info.iter))
 
     def _run(self):
