@@ -446,7 +446,10 @@ def test_sigterm_withdraws_token_and_exits_cleanly(logdir):
         while c.alive and time.monotonic() < end:
             time.sleep(0.02)
         assert not c.alive
-    assert proc.stop() == 0 and "STOPPED" in proc.lines
+        t0 = time.monotonic()
+        assert proc.p.wait(20) == 0
+        shutdown_s = time.monotonic() - t0
+    assert proc.stop() == 0 and shutdown_s < 10 and "STOPPED" in proc.lines
 
 
 @pytest.mark.parametrize(
