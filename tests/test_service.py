@@ -357,11 +357,15 @@ def run_closed_loop(sc, client, steps, agents=None):
             rr = client.filter(a, x, u_des, sc.dt, t=t, seq=k)
             rl = local[a].filter(x, u_des, sc.dt)
             assert np.array_equal(rr.u, rl.u), (k, a, rr.u, rl.u)
-            assert rr.intervening == rl.intervening and rr.status == rl.status
+            assert rr.intervening == rl.intervening and rr.status == rl.status and rr.fallback == rl.fallback
+            assert rr.values == {k: float(v) for k, v in rl.values.items()}
+            violations += sum(1 for v in rl.phi.values() if v < -1e-9)  # phi at the current state
             u_all[a] = rr.u
             interventions += rr.intervening
         x = sc.plant_step(x, u_all, sc.dt)
         violations += sc.violations(x) if hasattr(sc, "violations") else 0
+    for a in agents:  # phi at the final state
+        violations += sum(1 for v in local[a].filter(x, np.zeros(sc.control_dim), sc.dt).phi.values() if v < -1e-9)
     return violations, interventions
 
 
