@@ -1,0 +1,140 @@
+"""``rta-service simulate`` and ``rta-service verify``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+SCENARIO_CHOICES = ("inspection", "docking-2d", "docking-3d", "integrator")
+KIND_CHOICES = ("explicit_asif", "explicit_simplex", "implicit_asif", "implicit_simplex")
+
+
+def _scenario(args):
+    from rta_service.zoo import get_scenario
+
+    opts = {}
+    if args.scenario == "inspection":
+        opts = {"deputies": args.deputies, "hocbf": args.hocbf}
+    elif args.scenario == "integrator":
+        opts = {"dim": args.dim}
+    return get_scenario(args.scenario, **opts)
+
+
+def _common(p):
+    p.add_argument("scenario", choices=SCENARIO_CHOICES)
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--deputies", type=int, default=5, help="inspection: number of deputies (default 5)")
+    p.add_argument("--hocbf", action="store_true", help="inspection: HOCBF chief-collision constraint")
+    p.add_argument("--dim", type=int, default=2, choices=(1, 2, 3), help="integrator: dimension (default 2)")
+    p.add_argument("--rta", default="explicit_asif", choices=KIND_CHOICES, help="RTA kind (default explicit_asif)")
+    p.add_argument("--steps", type=int, default=None, help="number of steps (default: the scenario's)")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("simulate", help="closed-loop simulation of a zoo scenario: summary, trajectory, figures")
+    _common(p)
+    p.add_argument("--mode", choices=("scan", "loop"), default="scan", help="jitted lax.scan or a Python loop over rta.filter")
+    p.set_defaults(func=cmd_simulate)
+    p = sub.add_parser("verify", help="random safe initial conditions, all episodes vmapped: violations and margins")
+    _common(p)
+    p.add_argument("--samples", type=int, default=1000)
+    p.add_argument("--batch", type=int, default=100, help="episodes per vmapped batch")
+    p.set_defaults(func=cmd_verify)
+
+
+def cmd_simulate(args) -> int:
+    from tqdm import tqdm
+
+    from rta_service.sim import simulate
+    from rta_service.sim.figures import write_figures
+
+    sc = _scenario(args)
+    steps = sc.steps if args.steps is None else args.steps
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with tqdm(total=steps, desc=f"simulate {sc.name} ({args.mode})", unit="step") as bar:
+        kw = {"chunks": 10} if args.mode == "scan" else {}
+        res = simulate(sc, mode=args.mode, kind=args.rta, steps=steps, progress=bar.update, **kw)
+    summary = res.summary()
+    summary["hocbf"] = bool(args.hocbf) if sc.name == "inspection" else False
+    summary["seed"] = args.seed
+    if sc.name == "inspection":
+        N = len(sc.agents)
+        P = res.xs[:, : 6 * N].reshape(-1, N, 6)[:, :, :3]
+        summary["min_chief_distance"] = float(np.linalg.norm(P, axis=2).min())
+    np.savez_compressed(
+        out / "trajectory.npz", t=res.t, x=res.xs, u=res.us, u_des=res.u_des, intervening=res.intervening,
+        h=res.h, phi=res.phi, status=res.status, constraint_names=np.array(res.names), agents=np.array(res.agents),
+    )
+    figs = write_figures(res, out / "figures", hocbf=args.hocbf)
+    summary["figures"] = [str(f.relative_to(out)) for f in figs]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps({k: summary[k] for k in ("scenario", "steps", "interventions", "violations", "compile_s", "run_s")}))
+    return 0 if summary["violations"] == 0 else 1
+
+
+def sample_safe(sc, kind: str, count: int, seed: int) -> tuple[np.ndarray, int]:
+    """Rejection sampling: initial states where every agent's h ≥ 0 and φ ≥ 0. Returns (states, tried)."""
+    import jax
+    import jax.numpy as jnp
+
+    from rta_service.sim.runner import _values_fn
+
+    filt = sc.make_filter(sc.agents[0], kind)
+    vals = jax.jit(jax.vmap(jax.vmap(_values_fn(filt), in_axes=(None, 0), axis_size=len(sc.agents)), in_axes=(0, None)))
+    P = sc.stacked_params()
+    rng = np.random.default_rng(seed)
+    keep, tried = [], 0
+    while sum(len(k) for k in keep) < count:
+        cand = sc.sampler(rng, 4096)
+        tried += len(cand)
+        h, phi = vals(jnp.asarray(cand), P)
+        ok = np.all(np.asarray(h) >= 0, axis=(1, 2)) & np.all(np.asarray(phi) >= 0, axis=(1, 2))
+        keep.append(cand[ok])
+        if tried > 1000 * count:
+            raise RuntimeError("rejection sampling found too few safe initial states")
+    return np.concatenate(keep)[:count], tried
+
+
+def cmd_verify(args) -> int:
+    from tqdm import tqdm
+
+    from rta_service.sim import simulate_batch
+    from rta_service.sim.figures import histogram_figure
+
+    sc = _scenario(args)
+    steps = args.steps if args.steps is not None else sc.steps
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    x0s, tried = sample_safe(sc, args.rta, args.samples, args.seed)
+    with tqdm(total=args.samples, desc=f"verify {sc.name}", unit="episode") as bar:
+        st = simulate_batch(sc, x0s, kind=args.rta, steps=steps, batch=args.batch, progress=bar.update)
+    names = st["names"]
+    worst = st["min_phi"].min(axis=1)
+    e = int(np.argmin(worst))
+    k = int(np.argmin(st["min_phi"][e]))
+    agent_steps = steps * len(sc.agents)
+    report = {
+        "scenario": sc.name, "rta": args.rta, "samples": args.samples, "candidates_tried": tried, "steps": steps,
+        "deputies": len(sc.agents), "seed": args.seed,
+        "violations": int(st["violations"].sum()), "episodes_with_violations": int((st["violations"] > 0).sum()),
+        "fallbacks": int(st["fallbacks"].sum()),
+        "intervention_rate": {"mean": float(st["interventions"].mean() / agent_steps),
+                              "min": float(st["interventions"].min() / agent_steps),
+                              "max": float(st["interventions"].max() / agent_steps)},
+        "worst_margin": {"phi": float(worst[e]), "constraint": names[k], "episode": e,
+                         "step": int(st["argmin_step"][e, k]), "initial_state": x0s[e].tolist()},
+        "min_phi": {n: float(st["min_phi"][:, j].min()) for j, n in enumerate(names)},
+        "min_h": {n: float(st["min_h"][:, j].min()) for j, n in enumerate(names)},
+        "compile_s": st["compile_s"], "run_s": st["run_s"],
+    }
+    (out / "figures").mkdir(exist_ok=True)
+    histogram_figure(st, out / "figures" / "min_phi_histogram.png",
+                     f"verify {sc.name}: min φ per episode ({args.samples} episodes × {steps} steps)")
+    np.savez_compressed(out / "episodes.npz", x0=x0s, **{k: v for k, v in st.items() if isinstance(v, np.ndarray)})
+    (out / "verify.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps({k: report[k] for k in ("scenario", "samples", "steps", "violations", "worst_margin", "run_s")}))
+    return 0 if report["violations"] == 0 else 1

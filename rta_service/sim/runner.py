@@ -1,0 +1,293 @@
+"""Closed-loop simulation: plant, primary controller and one RTA filter per agent.
+
+Two execution modes with the same results:
+
+- :func:`simulate_scan`: the whole run is one jitted ``lax.scan`` (optionally
+  in chunks, for a progress bar); the agents' filters are ONE filter
+  ``vmap``-ped over the agents' parameter pytrees (each agent's constraints
+  read its own block through its parameters).
+- :func:`simulate_loop`: a Python loop through the standard ``rta.filter``
+  interface, numpy in and out: what a service or a foreign simulator does.
+
+:func:`simulate_batch` runs many episodes at once (``vmap`` over initial
+states) and keeps only per-episode statistics.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import rta_service as rta  # noqa: F401  (float64)
+
+
+@dataclass
+class SimResult:
+    """A recorded closed-loop run (numpy arrays).
+
+    ``xs``: (T+1, n) states; ``us``/``u_des``: (T, N, m) safe and desired
+    controls; ``intervening``: (T, N); ``h``/``phi``: (T+1, N, nc) constraint
+    values at every state (the last row at the final state); ``status``: (T, N).
+    """
+
+    scenario: str
+    agents: list[str]
+    names: tuple[str, ...]
+    dt: float
+    xs: np.ndarray
+    us: np.ndarray
+    u_des: np.ndarray
+    intervening: np.ndarray
+    h: np.ndarray
+    phi: np.ndarray
+    status: np.ndarray
+    compile_s: float = 0.0
+    run_s: float = 0.0
+    mode: str = "scan"
+    kind: str = "explicit_asif"
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return self.us.shape[0]
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.arange(self.xs.shape[0]) * self.dt
+
+    def summary(self) -> dict:
+        """The run's figures of merit (JSON-ready)."""
+        return {
+            "scenario": self.scenario,
+            "kind": self.kind,
+            "mode": self.mode,
+            "deputies": len(self.agents),
+            "agents": list(self.agents),
+            "steps": int(self.steps),
+            "dt": self.dt,
+            "min_phi": {n: float(self.phi[..., k].min()) for k, n in enumerate(self.names)},
+            "min_h": {n: float(self.h[..., k].min()) for k, n in enumerate(self.names)},
+            "interventions": int(self.intervening.sum()),
+            "agent_steps": int(self.intervening.size),
+            "violations": int(np.any(self.phi < 0, axis=(1, 2)).sum()),
+            "fallbacks": int((self.status != 0).sum()),
+            "compile_s": self.compile_s,
+            "run_s": self.run_s,
+            **self.extra,
+        }
+
+
+def _agent_filter(scenario, kind, opts):
+    """The one filter shared by all agents (built for the first agent; agents differ by params)."""
+    return scenario.make_filter(scenario.agents[0], kind, **opts)
+
+
+def _values_fn(filt):
+    """``(h, phi)`` of the filter's constraints at ``x`` with parameters ``p``."""
+
+    def values(x, p):
+        h = jnp.stack([c.value(x, p) for c in filt.constraints])
+        phi = jnp.stack([c.monitor(x, p) for c in filt.constraints])
+        return h, phi
+
+    return values
+
+
+def _stack_states(filt, N):
+    s0 = filt.init()
+    return jax.tree_util.tree_map(lambda a: jnp.stack([jnp.asarray(a)] * N), s0)
+
+
+def make_step(scenario, filt, dt):
+    """One closed-loop step for all agents, ``(x, fstate, k) -> (x⁺, fstate⁺, record)``."""
+    P = scenario.stacked_params()
+
+    def agent_step(s, x, u_des, p):
+        return filt.step(s, x, u_des, dt, p)
+
+    vstep = jax.vmap(agent_step, in_axes=(0, None, 0, 0), axis_size=len(scenario.agents))
+
+    def step(x, fstate, k):
+        U_des = scenario.primary_jax(x, k * dt)
+        U, fstate, info = vstep(fstate, x, U_des, P)
+        x_next = scenario.plant_step_jax(x, U, dt)
+        return x_next, fstate, (x, U, U_des, info)
+
+    return step, P
+
+
+def simulate_scan(scenario, kind: str = "explicit_asif", steps: int | None = None, x0=None,
+                  chunks: int = 1, progress: Callable[[int], None] | None = None, **filter_opts) -> SimResult:
+    """The whole closed loop as a jitted ``lax.scan`` (in ``chunks`` pieces; ``progress(n_steps)`` after each)."""
+    steps = scenario.steps if steps is None else int(steps)
+    dt = scenario.dt
+    N = len(scenario.agents)
+    filt = _agent_filter(scenario, kind, filter_opts)
+    step, P = make_step(scenario, filt, dt)
+    values = jax.vmap(_values_fn(filt), in_axes=(None, 0), axis_size=N)
+    chunks = max(1, min(int(chunks), steps))
+    L = -(-steps // chunks)
+
+    def run_chunk(x, fstate, k0, length):
+        def body(carry, k):
+            x, fs = carry
+            x_next, fs, (xk, U, U_des, info) = step(x, fs, k)
+            return (x_next, fs), (xk, U, U_des, info.intervening, info.h, info.phi, info.status)
+
+        return jax.lax.scan(body, (x, fstate), k0 + jnp.arange(length))
+
+    x = jnp.asarray(scenario.initial_state() if x0 is None else x0, jnp.float64)
+    fstate = _stack_states(filt, N)
+    t0 = time.perf_counter()
+    compiled = {}
+    lengths = [min(L, steps - c * L) for c in range(chunks) if steps - c * L > 0]
+    for length in sorted(set(lengths)):
+        compiled[length] = jax.jit(run_chunk, static_argnums=3).lower(x, fstate, 0, length).compile()
+    final_values = jax.jit(values).lower(x, P).compile()
+    compile_s = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    outs, k0 = [], 0
+    for length in lengths:
+        (x, fstate), out = compiled[length](x, fstate, k0)
+        jax.block_until_ready(x)
+        outs.append(out)
+        k0 += length
+        if progress:
+            progress(length)
+    hT, phiT = final_values(x, P)
+    jax.block_until_ready(phiT)
+    run_s = time.perf_counter() - t0
+    xs, us, ud, iv, h, phi, st = (np.concatenate([np.asarray(o[j]) for o in outs]) for j in range(7))
+    return SimResult(
+        scenario=scenario.name, agents=list(scenario.agents), names=tuple(filt.constraint_names), dt=dt,
+        xs=np.concatenate([xs, np.asarray(x)[None]]), us=us, u_des=ud, intervening=iv,
+        h=np.concatenate([h, np.asarray(hT)[None]]), phi=np.concatenate([phi, np.asarray(phiT)[None]]),
+        status=st, compile_s=compile_s, run_s=run_s, mode="scan", kind=kind,
+    )
+
+
+def simulate_loop(scenario, kind: str = "explicit_asif", steps: int | None = None, x0=None,
+                  progress: Callable[[int], None] | None = None, progress_every: int = 100, **filter_opts) -> SimResult:
+    """Step by step in Python through ``rta.filter`` (numpy plant and primary)."""
+    steps = scenario.steps if steps is None else int(steps)
+    dt = scenario.dt
+    agents = list(scenario.agents)
+    N, m = len(agents), scenario.control_dim
+    filters = [scenario.make_filter(a, kind, **filter_opts) for a in agents]
+    names = tuple(filters[0].constraint_names)
+    x = np.array(scenario.initial_state() if x0 is None else x0, np.float64)
+
+    t0 = time.perf_counter()
+    for f in filters:  # compile (same dt for every agent: one trace per filter object)
+        f.warmup(x, np.zeros(m), dt)
+    compile_s = time.perf_counter() - t0
+
+    nc = len(names)
+    xs = np.empty((steps + 1, x.size))
+    us, ud = np.empty((steps, N, m)), np.empty((steps, N, m))
+    iv = np.empty((steps, N), bool)
+    h, phi = np.empty((steps + 1, N, nc)), np.empty((steps + 1, N, nc))
+    st = np.empty((steps, N), np.int32)
+    status_codes = {v: k for k, v in rta.status.STATUS_NAMES.items()}
+    t0 = time.perf_counter()
+    for k in range(steps):
+        xs[k] = x
+        U_des = scenario.primary_all(x, k * dt)
+        u_all = {}
+        for i, (a, f) in enumerate(zip(agents, filters)):
+            r = f.filter(x, U_des[i], dt)
+            u_all[a] = us[k, i] = r.u
+            ud[k, i] = U_des[i]
+            iv[k, i] = r.intervening
+            h[k, i] = list(r.values.values())
+            phi[k, i] = list(r.phi.values())
+            st[k, i] = status_codes[r.status]
+        x = scenario.plant_step(x, u_all, dt)
+        if progress and (k + 1) % progress_every == 0:
+            progress(progress_every)
+    xs[steps] = x
+    run_s = time.perf_counter() - t0
+    fv = jax.jit(jax.vmap(_values_fn(filters[0]), in_axes=(None, 0), axis_size=N))
+    hT, phiT = fv(jnp.asarray(x), scenario.stacked_params())
+    h[steps], phi[steps] = np.asarray(hT), np.asarray(phiT)
+    if progress and steps % progress_every:
+        progress(steps % progress_every)
+    return SimResult(
+        scenario=scenario.name, agents=agents, names=names, dt=dt, xs=xs, us=us, u_des=ud, intervening=iv,
+        h=h, phi=phi, status=st, compile_s=compile_s, run_s=run_s, mode="loop", kind=kind,
+    )
+
+
+def simulate(scenario, mode: str = "scan", **kw) -> SimResult:
+    if mode == "scan":
+        return simulate_scan(scenario, **kw)
+    if mode == "loop":
+        return simulate_loop(scenario, **kw)
+    raise ValueError(f"mode must be 'scan' or 'loop', got {mode!r}")
+
+
+def simulate_batch(scenario, x0s, kind: str = "explicit_asif", steps: int | None = None, batch: int = 100,
+                   progress: Callable[[int], None] | None = None, **filter_opts) -> dict:
+    """Many episodes from the initial states ``x0s`` (E, n), vmapped; per-episode statistics only.
+
+    Returns numpy arrays: ``min_phi``/``min_h`` (E, nc) over time and agents,
+    ``argmin_step`` (E, nc), ``interventions`` (E,), ``violations`` (E,)
+    (steps with any φ < 0), ``fallbacks`` (E,); plus ``names``, ``compile_s``, ``run_s``.
+    """
+    steps = scenario.steps if steps is None else int(steps)
+    dt = scenario.dt
+    N = len(scenario.agents)
+    filt = _agent_filter(scenario, kind, filter_opts)
+    step, P = make_step(scenario, filt, dt)
+    values = jax.vmap(_values_fn(filt), in_axes=(None, 0), axis_size=N)
+    nc = len(filt.constraint_names)
+
+    def episode(x0):
+        def body(carry, k):
+            x, fs, mphi, arg, mh, n_iv, n_viol, n_fb = carry
+            x_next, fs, (_, _, _, info) = step(x, fs, k)
+            phi_k = info.phi.min(axis=0)
+            better = phi_k < mphi
+            return (
+                x_next, fs, jnp.minimum(mphi, phi_k), jnp.where(better, k, arg).astype(jnp.int32),
+                jnp.minimum(mh, info.h.min(axis=0)), (n_iv + info.intervening.sum()).astype(jnp.int32),
+                (n_viol + jnp.any(info.phi < 0)).astype(jnp.int32), (n_fb + jnp.sum(info.status != 0)).astype(jnp.int32),
+            ), None
+
+        init = (x0, _stack_states(filt, N), jnp.full(nc, jnp.inf), jnp.zeros(nc, jnp.int32), jnp.full(nc, jnp.inf),
+                jnp.int32(0), jnp.int32(0), jnp.int32(0))
+        (xT, _, mphi, arg, mh, n_iv, n_viol, n_fb), _ = jax.lax.scan(body, init, jnp.arange(steps, dtype=jnp.int32))
+        hT, phiT = values(xT, P)
+        phiT = phiT.min(axis=0)
+        arg = jnp.where(phiT < mphi, steps, arg)
+        return (jnp.minimum(mphi, phiT), arg, jnp.minimum(mh, hT.min(axis=0)), n_iv,
+                n_viol + jnp.any(phiT < 0), n_fb)
+
+    x0s = np.asarray(x0s, np.float64)
+    E = x0s.shape[0]
+    batch = max(1, min(batch, E))
+    pad = (-E) % batch
+    xpad = np.concatenate([x0s, np.repeat(x0s[-1:], pad, axis=0)]) if pad else x0s
+    t0 = time.perf_counter()
+    fn = jax.jit(jax.vmap(episode)).lower(jnp.asarray(xpad[:batch])).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    parts = []
+    for b in range(0, xpad.shape[0], batch):
+        out = fn(jnp.asarray(xpad[b : b + batch]))
+        parts.append([np.asarray(o) for o in out])
+        if progress:
+            progress(min(batch, E - b))
+    run_s = time.perf_counter() - t0
+    cols = [np.concatenate([p[j] for p in parts])[:E] for j in range(6)]
+    return {
+        "names": tuple(filt.constraint_names), "min_phi": cols[0], "argmin_step": cols[1], "min_h": cols[2],
+        "interventions": cols[3], "violations": cols[4], "fallbacks": cols[5], "compile_s": compile_s,
+        "run_s": run_s, "steps": steps, "agents": N,
+    }

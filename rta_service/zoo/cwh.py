@@ -1,0 +1,283 @@
+"""Clohessy–Wiltshire spacecraft scenarios: the paper's N-deputy inspection and 2D/3D docking.
+
+Everything here is user-level code over the public ``rta`` API: a system
+(``rta.ControlAffineSystem`` / ``rta.LinearSystem``), constraints
+(``rta.Constraint`` with h, φ and α), a backup controller, and a filter.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+
+import rta_service as rta
+from rta_service.zoo.scenario import Scenario, snorm, sroot, standard_factory
+
+MEAN_MOTION = 0.001027  # n [rad/s]
+MASS = 12.0  # m [kg]
+U_MAX = 1.0  # [N]
+
+
+def cwh_matrices(dim: int = 3, n: float = MEAN_MOTION, m: float = MASS):
+    """``(A, B)`` of the CWH equations; state ``[p, v]`` (2D: x, y; 3D: x, y, z)."""
+    if dim == 3:
+        A = np.zeros((6, 6))
+        A[0:3, 3:6] = np.eye(3)
+        A[3, 0], A[3, 4], A[4, 3], A[5, 2] = 3 * n**2, 2 * n, -2 * n, -(n**2)
+        B = np.vstack([np.zeros((3, 3)), np.eye(3) / m])
+    elif dim == 2:
+        A = np.zeros((4, 4))
+        A[0:2, 2:4] = np.eye(2)
+        A[2, 0], A[2, 3], A[3, 2] = 3 * n**2, 2 * n, -2 * n
+        B = np.vstack([np.zeros((2, 2)), np.eye(2) / m])
+    else:
+        raise ValueError(f"CWH dimension must be 2 or 3, got {dim}")
+    return A, B
+
+
+def cwh_system(dim: int = 3) -> rta.LinearSystem:
+    """A single CWH spacecraft with exact zero-order-hold propagation and ``|u| ≤ 1 N``."""
+    A, B = cwh_matrices(dim)
+    return rta.LinearSystem(A, B, u_min=-U_MAX, u_max=U_MAX)
+
+
+def lqr_gain(A, B, Q, R) -> np.ndarray:
+    """Continuous-time LQR gain ``K`` (``u = −K x``)."""
+    P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    return np.linalg.solve(R, B.T @ P)
+
+
+# -- the paper's inspection problem ---------------------------------------------
+R_COLLIDE = 10.0  # chief radius + deputy radius [m]
+V0, V1 = 0.2, 4 * MEAN_MOTION  # dynamic speed limit v0 + v1‖p‖
+V_MAX = 2.0  # velocity limit per axis [m/s]
+R_MAX = 1000.0
+A_MAX = U_MAX / MASS - 3 * MEAN_MOTION**2 * R_MAX - 2 * MEAN_MOTION * min(V_MAX, V0 + V1 * R_MAX)
+SUN_HALF_ANGLE = np.pi / 6
+INSPECTION_X0 = np.array([
+    [-726.02371369, 468.57059501, -276.955184],
+    [-9.92771938, -642.69600232, -626.99606681],
+    [733.01511413, -445.64516233, 133.1485955],
+    [-841.26561104, 27.0420982, -3.48942661],
+    [366.531211, -660.69545305, -325.17854097],
+])
+THETA_SUN0 = 1.36751792
+T_SWITCH = 1250.0  # the primary turns to the sun side of the chief [s]
+
+
+def own(x, p):
+    """The full state reordered so that this deputy's 6-vector comes first (``p['perm']``)."""
+    return x[p["perm"]]
+
+
+def sun_vector(theta):
+    return -jnp.array([jnp.cos(theta), jnp.sin(theta), 0.0])
+
+
+def sun_angle(pos, theta):
+    """Angle [rad] between the deputy position and the chief-to-sun vector."""
+    e = sun_vector(theta)
+    return jnp.arctan2(snorm(jnp.cross(pos, e), 1e-12), pos @ e)
+
+
+def cone_distance(pos, theta):
+    """Signed distance from ``pos`` to the 30° sun exclusion cone (negative inside)."""
+    gap = sun_angle(pos, theta) - SUN_HALF_ANGLE
+    r = snorm(pos, 1e-12)
+    return jnp.where(gap < np.pi / 2, r * jnp.sin(gap), r)
+
+
+SAMPLING_MARGIN = 1e-3  # tightening of the speed/velocity h against zero-order-hold sampling error
+
+
+def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING_MARGIN) -> list[rta.Constraint]:
+    """The ten (for N = 5) constraints of one deputy, over the reordered full state.
+
+    ``margin`` shrinks the speed and velocity-limit h by a constant (a smaller
+    limit, still control invariant; φ keeps the true limit): the continuous
+    CBF condition enforced at 1 s samples lets those two constraints overshoot
+    by ~1e-4 between samples. ``margin=0`` gives the reference run's h exactly.
+    """
+
+    def chief(x, p):
+        z = own(x, p)
+        r = jnp.linalg.norm(z[:3])
+        return sroot(2 * A_MAX * (r - R_COLLIDE)) + z[:3] @ z[3:6] / r
+
+    def chief_phi(x, p):
+        return jnp.linalg.norm(own(x, p)[:3]) - R_COLLIDE
+
+    if hocbf:  # ψ0 = ‖p‖ − 10 with relative degree 2: the CBF chain is built by autodiff
+        cs = [rta.Constraint("chief_collision", chief_phi, alpha=(0.01, 0.01), relative_degree=2)]
+    else:
+        cs = [rta.Constraint("chief_collision", chief, alpha=(0.01, 0.001), phi=chief_phi)]
+
+    for k in range(1, N):  # the k-th next deputy (cyclically)
+        def dep(x, p, k=k):
+            z = own(x, p)
+            dp, dv = z[:3] - z[6 * k : 6 * k + 3], z[3:6] - z[6 * k + 3 : 6 * k + 6]
+            d = jnp.linalg.norm(dp)
+            return sroot(4 * A_MAX * (d - R_COLLIDE)) + dp @ dv / d
+
+        def dep_phi(x, p, k=k):
+            z = own(x, p)
+            return jnp.linalg.norm(z[:3] - z[6 * k : 6 * k + 3]) - R_COLLIDE
+
+        cs.append(rta.Constraint(f"deputy_collision_{k}", dep, alpha=(0.01, 0.001), phi=dep_phi))
+
+    def speed(x, p):
+        z = own(x, p)
+        return V0 + V1 * jnp.linalg.norm(z[:3]) - snorm(z[3:6])
+
+    cs.append(rta.Constraint(
+        "dynamic_speed", lambda x, p: speed(x, p) - margin, alpha=(0.1, 0.1), phi=speed
+    ))
+
+    def sun(x, p):
+        z = own(x, p)
+        # distance to the rotating cone and its rate (the cone turns with θ̇ = −n)
+        d, d_dot = jax.jvp(cone_distance, (z[:3], z[-1]), (z[3:6], jnp.asarray(-MEAN_MOTION)))
+        return sroot(2 * A_MAX * d) + d_dot
+
+    def sun_phi(x, p):
+        z = own(x, p)
+        return sun_angle(z[:3], z[-1]) - SUN_HALF_ANGLE
+
+    cs.append(rta.Constraint("sun_avoidance", sun, alpha=(0.001, 0.0001), phi=sun_phi))
+    for k, axis in enumerate("xyz"):
+        def vel(x, p, k=k):
+            return V_MAX**2 - own(x, p)[3 + k] ** 2
+
+        cs.append(rta.Constraint(
+            f"velocity_{axis}", lambda x, p, vel=vel: vel(x, p) - margin, alpha=(0.1, 0.01), phi=vel
+        ))
+    return cs
+
+
+def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 2000,
+               margin: float = SAMPLING_MARGIN) -> Scenario:
+    """The paper's multi-deputy inspection (explicit ASIF, one filter per deputy)."""
+    N = int(deputies)
+    n_full = 6 * N + 1
+    A1, B1 = cwh_matrices(3)
+    A = scipy.linalg.block_diag(*([A1] * N), np.zeros((1, 1)))
+    B = scipy.linalg.block_diag(*([B1] * N))
+    B = np.vstack([B, np.zeros((1, 3 * N))])
+    c = np.zeros(n_full)
+    c[-1] = -MEAN_MOTION  # θ_sun drifts at −n
+    if x0 is None:
+        pos = _default_positions(N)
+        x0 = np.concatenate([np.concatenate([pos, np.zeros((N, 3))], axis=1).ravel(), [THETA_SUN0]])
+    x0 = np.asarray(x0, np.float64)
+
+    params = []
+    for i in range(N):
+        order = [(i + k) % N for k in range(N)]
+        perm = np.concatenate([np.arange(6 * j, 6 * j + 6) for j in order] + [[6 * N]])
+        G = np.zeros((n_full, 3))
+        G[6 * i + 3 : 6 * i + 6] = B1[3:6]
+        params.append({"perm": perm.astype(np.int32), "G": G})
+
+    Aj, cj = jnp.asarray(A), jnp.asarray(c)
+    system = rta.ControlAffineSystem(
+        f=lambda x, p: Aj @ x + cj, g=lambda x, p: p["G"], u_min=-U_MAX, u_max=U_MAX, params=params[0], n=n_full
+    )
+    constraints = inspection_constraints(N, hocbf, margin)
+
+    def factory(kind, p, **opts):
+        if kind != "explicit_asif":
+            raise ValueError(f"inspection supports explicit_asif, not {kind!r}")
+        return rta.ExplicitASIF(system, constraints, params=p, **opts)
+
+    K = lqr_gain(A1, B1, 0.05 * np.eye(6), 1000.0 * np.eye(3))
+    r0 = np.linalg.norm(x0[: 6 * N].reshape(N, 6)[:, :3], axis=1)
+
+    def primary(xp, x, t):
+        X = x[: 6 * N].reshape(N, 6)
+        th = x[6 * N]
+        side = xp.stack([xp.cos(th), xp.sin(th), 0.0 * th])
+        target = xp.concatenate([-r0[:, None] * side[None, :], xp.zeros((N, 3))], axis=1)
+        target = xp.where(t < T_SWITCH, 0.0 * target, target)
+        return xp.clip(-(X - target) @ K.T, -U_MAX, U_MAX)
+
+    def sampler(rng, count):
+        pos = rng.uniform(-1000, 1000, size=(count, N, 3))
+        vel = rng.uniform(-0.5, 0.5, size=(count, N, 3))
+        th = rng.uniform(0, 2 * np.pi, size=(count, 1))
+        return np.concatenate([np.concatenate([pos, vel], axis=2).reshape(count, -1), th], axis=1)
+
+    agents = [f"deputy{i + 1}" for i in range(N)]
+    return Scenario(
+        name="inspection", agents=agents, state_dim=n_full, control_dim=3,
+        agent_slices={a: slice(6 * i, 6 * i + 6) for i, a in enumerate(agents)}, shared_slice=slice(6 * N, 6 * N + 1),
+        dt=1.0, x0=x0, A=A, B=B, c=c, primary_fn=primary, filter_factory=factory, agent_params=params,
+        steps=steps, kinds=("explicit_asif",), options={"deputies": N, "hocbf": hocbf, "margin": margin}, sampler=sampler,
+    )
+
+
+def _default_positions(N: int) -> np.ndarray:
+    if N <= 5:
+        return INSPECTION_X0[:N]
+    rng = np.random.default_rng(N)  # more deputies: extra starts 600–900 m out, ≥ 100 m apart
+    pos = list(INSPECTION_X0)
+    while len(pos) < N:
+        d = rng.normal(size=3)
+        cand = d / np.linalg.norm(d) * rng.uniform(600, 900)
+        if min(np.linalg.norm(cand - q) for q in pos) > 100:
+            pos.append(cand)
+    return np.asarray(pos)
+
+
+# -- docking -----------------------------------------------------------------------
+DOCK_V0, DOCK_V1 = 0.2, 2 * MEAN_MOTION  # speed limit v0 + v1‖p‖
+DOCK_V_LIMIT = 2.0  # per-axis velocity limit [m/s]
+
+
+def docking(dim: int = 3, steps: int = 1500, x0=None, margin: float = 0.05) -> Scenario:
+    """Docking at the chief: distance-dependent speed limit and per-axis velocity limits.
+
+    ``margin`` [m/s] tightens the explicit speed-limit h against sampling error (φ is the true limit).
+    """
+    system = cwh_system(dim)
+    A, B = cwh_matrices(dim)
+
+    def speed(x, p):
+        return DOCK_V0 + DOCK_V1 * snorm(x[:dim]) - snorm(x[dim:])
+
+    def vel(k):
+        return lambda x, p: DOCK_V_LIMIT**2 - x[dim + k] ** 2
+
+    axes = "xyz"[:dim]
+    explicit = [rta.Constraint("speed_limit", lambda x, p: speed(x, p) - margin, alpha=(0.05, 0.1), phi=speed)]
+    explicit += [rta.Constraint(f"velocity_{a}", vel(k), alpha=(0.05, 0.1)) for k, a in enumerate(axes)]
+    implicit = [rta.Constraint(c.name, lambda x, p, c=c: c.monitor(x, p) - 0.2 * margin, alpha=(0.5, 0.0), phi=c.monitor)
+                for c in explicit]
+
+    # Backup: stop. Cancel the CWH drift and damp the velocity (LQR on v̇ = w, Q = I, R = 100·I).
+    k_stop = float(lqr_gain(np.zeros((1, 1)), np.ones((1, 1)), np.eye(1), 100 * np.eye(1))[0, 0])
+    A21, A22 = jnp.asarray(A[dim:, :dim]), jnp.asarray(A[dim:, dim:])
+    backup = rta.BackupController.stateless(
+        lambda x, p: jnp.clip(MASS * (-A21 @ x[:dim] - A22 @ x[dim:] - k_stop * x[dim:]), -U_MAX, U_MAX), name="stop"
+    )
+    K = lqr_gain(A, B, np.eye(2 * dim), np.eye(dim))  # aggressive primary: straight at the chief
+
+    def primary(xp, x, t):
+        return xp.clip(-(K @ x), -U_MAX, U_MAX)[None, :]
+
+    if x0 is None:
+        x0 = np.array([800.0, 600.0, 400.0][:dim] + [0.0] * dim)
+
+    def sampler(rng, count):
+        pos = rng.uniform(-1000, 1000, size=(count, dim))
+        vel_ = rng.uniform(-2, 2, size=(count, dim))
+        return np.concatenate([pos, vel_], axis=1)
+
+    return Scenario(
+        name=f"docking-{dim}d", agents=["deputy"], state_dim=2 * dim, control_dim=dim,
+        agent_slices={"deputy": slice(0, 2 * dim)}, shared_slice=slice(2 * dim, 2 * dim), dt=1.0,
+        x0=np.asarray(x0, np.float64), A=A, B=B, c=np.zeros(2 * dim), primary_fn=primary,
+        filter_factory=standard_factory(system, explicit, implicit, backup, backup_window=60, dt=1.0),
+        agent_params=[None], steps=steps, options={"dim": dim}, sampler=sampler,
+    )

@@ -1,0 +1,84 @@
+"""Simulation: scan and loop modes agree; every zoo configuration stays safe; the CLI writes its files."""
+
+import json
+
+import numpy as np
+import pytest
+
+from rta_service.cli import main
+from rta_service.sim import simulate_batch, simulate_loop, simulate_scan
+from rta_service.zoo import KINDS, get_scenario
+
+
+@pytest.mark.parametrize("name,kind,steps", [
+    ("inspection", "explicit_asif", 150),
+    ("docking-2d", "implicit_asif", 60),
+    ("docking-3d", "explicit_simplex", 60),
+    ("integrator", "implicit_simplex", 80),
+])
+def test_scan_and_loop_agree(name, kind, steps):
+    sc = get_scenario(name)
+    a = simulate_scan(sc, kind=kind, steps=steps, chunks=3)
+    b = simulate_loop(sc, kind=kind, steps=steps)
+    np.testing.assert_allclose(a.xs, b.xs, rtol=0, atol=1e-9 * (1 + np.abs(a.xs).max()))
+    np.testing.assert_allclose(a.us, b.us, atol=1e-9)
+    np.testing.assert_allclose(a.phi, b.phi, atol=1e-9 * (1 + np.abs(a.phi).max()))
+    assert np.array_equal(a.intervening, b.intervening)
+
+
+def test_chunked_scan_equals_single_scan():
+    sc = get_scenario("integrator", dim=2)
+    a = simulate_scan(sc, steps=50, chunks=1)
+    b = simulate_scan(sc, steps=50, chunks=7)
+    np.testing.assert_array_equal(a.xs, b.xs)
+
+
+CONFIGS = [(n, k) for n in ("docking-2d", "docking-3d") for k in KINDS]
+CONFIGS += [(f"integrator-{d}d", k) for d in (1, 2, 3) for k in KINDS]
+
+
+@pytest.mark.parametrize("name,kind", CONFIGS)
+def test_zero_violations(name, kind):
+    sc = get_scenario(name)
+    steps = 400 if name.startswith("docking") else 120
+    res = simulate_scan(sc, kind=kind, steps=steps)
+    s = res.summary()
+    assert s["violations"] == 0, s["min_phi"]
+    assert s["interventions"] > 0  # the primary is unsafe: the filter had to act
+
+
+def test_batch_matches_single_runs():
+    sc = get_scenario("integrator", dim=1)
+    x0s = np.array([[0.0, 0.0], [2.0, 1.0], [-3.0, -1.5]])
+    st = simulate_batch(sc, x0s, kind="explicit_asif", steps=60, batch=2)
+    for e, x0 in enumerate(x0s):
+        r = simulate_scan(sc, kind="explicit_asif", steps=60, x0=x0)
+        np.testing.assert_allclose(st["min_phi"][e], r.phi.min(axis=(0, 1)), atol=1e-12)
+        assert st["interventions"][e] == r.intervening.sum()
+    assert st["violations"].sum() == 0
+
+
+def test_cli_simulate_writes_documented_files(tmp_path):
+    out = tmp_path / "run"
+    rc = main(["simulate", "inspection", "--out", str(out), "--steps", "40", "--deputies", "3", "--hocbf"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    for key in ("scenario", "deputies", "steps", "min_phi", "min_h", "interventions", "violations", "compile_s", "run_s"):
+        assert key in s
+    assert s["deputies"] == 3 and s["steps"] == 40 and s["violations"] == 0
+    assert set(s["min_phi"]) == set(s["min_h"]) and "chief_collision" in s["min_phi"]
+    z = np.load(out / "trajectory.npz")
+    assert z["x"].shape == (41, 19) and z["u"].shape == (40, 3, 3)
+    figs = sorted(p.name for p in (out / "figures").glob("*.png"))
+    assert figs == ["hocbf.png", "inspection.png", "trajectories_3d.png"]
+
+
+def test_cli_simulate_loop_and_verify(tmp_path):
+    rc = main(["simulate", "integrator", "--out", str(tmp_path / "a"), "--mode", "loop", "--rta", "implicit_asif", "--steps", "30"])
+    assert rc == 0
+    assert (tmp_path / "a" / "figures" / "integrator.png").exists()
+    rc = main(["verify", "docking-2d", "--samples", "20", "--steps", "100", "--batch", "10", "--out", str(tmp_path / "v")])
+    assert rc == 0
+    rep = json.loads((tmp_path / "v" / "verify.json").read_text())
+    assert rep["violations"] == 0 and rep["samples"] == 20
+    assert (tmp_path / "v" / "figures" / "min_phi_histogram.png").exists()
