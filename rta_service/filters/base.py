@@ -78,7 +78,7 @@ class FilterInfo(NamedTuple):
     source: jax.Array
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class FilterResult:
     """One decision of ``rta.filter``.
 
@@ -215,26 +215,61 @@ class RTAFilter:
         raise NotImplementedError
 
     # -- object form -----------------------------------------------------
+    # The object form keeps the filter state on the host as numpy leaves and gets
+    # one flat float64 vector back per call (decision + new state): feeding device
+    # outputs back in as inputs, and one transfer per output, each cost microseconds.
     def _object_setup(self):
-        self._state = self.init()
+        leaves, self._state_tree = jax.tree_util.tree_flatten(self.init())
+        self._state_leaves = [(np.shape(a), np.asarray(a).dtype) for a in leaves]
+        self._state_size = sum(int(np.prod(shape)) for shape, _ in self._state_leaves)
         self._compiled: dict[float, Callable] = {}
+        self._flat = np.asarray(self._flat_state(self.init()))
+        labels = self.row_labels
+        m, k, nc = self.system.m, len(labels), len(self.constraint_names)
+        o = m + 5
+        self._slices = (slice(0, m), slice(o, o + k), slice(o + k, o + 2 * k), slice(o + 2 * k, o + 2 * k + nc),
+                        slice(o + 2 * k + nc, o + 2 * k + 2 * nc))
+
+    def _unflatten_state(self, flat, xp=jnp):
+        """The state pytree from its flat float64 form (in the graph with ``xp=jnp``)."""
+        leaves, off = [], 0
+        for shape, dtype in self._state_leaves:
+            size = int(np.prod(shape))
+            leaves.append(xp.reshape(flat[off : off + size], shape).astype(dtype))
+            off += size
+        return jax.tree_util.tree_unflatten(self._state_tree, leaves)
+
+    @staticmethod
+    def _flat_state(state) -> jax.Array:
+        leaves = jax.tree_util.tree_leaves(state)
+        if not leaves:
+            return jnp.zeros(0)
+        return jnp.concatenate([jnp.ravel(jnp.asarray(leaf)).astype(jnp.float64) for leaf in leaves])
 
     def reset(self, c0=None) -> None:
         """Forget latches and backup-controller state (a fresh ``init``)."""
-        self._state = self.init(c0)
+        self._flat = np.asarray(self._flat_state(self.init(c0)))
 
     @property
     def state(self):
-        """The functional filter state held between ``filter`` calls."""
-        return self._state
+        """The functional filter state held between ``filter`` calls (numpy leaves)."""
+        return self._unflatten_state(self._flat, xp=np)
+
+    @state.setter
+    def state(self, value):
+        self._flat = np.asarray(self._flat_state(value))
+
+    @property
+    def _state(self):  # the state as the functional core sees it
+        return self.state
 
     def _packed_step(self, dt: float):
         fn = self._compiled.get(dt)
         if fn is None:
 
-            def packed(state, x, u_des, p):
-                u, state, info = self.step(state, x, u_des, dt, p)
-                return pack_info(u, info), state
+            def packed(flat_state, x, u_des, p):
+                u, state, info = self.step(self._unflatten_state(flat_state), x, u_des, dt, p)
+                return jnp.concatenate([self._flat_state(state), pack_info(u, info)])
 
             fn = jax.jit(packed)
             self._compiled[dt] = fn
@@ -250,7 +285,7 @@ class RTAFilter:
         n = self.system.n
         if arr.shape != (n,):
             raise InvalidInputError(f"state must have shape ({n},), got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr.sum()) and not np.all(np.isfinite(arr)):
             raise InvalidInputError(f"state contains NaN/inf at indices {np.flatnonzero(~np.isfinite(arr)).tolist()}")
         return arr
 
@@ -262,7 +297,7 @@ class RTAFilter:
         m = self.system.m
         if arr.shape != (m,):
             raise InvalidInputError(f"u_des must have shape ({m},), got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr.sum()) and not np.all(np.isfinite(arr)):
             raise InvalidInputError(f"u_des contains NaN/inf at indices {np.flatnonzero(~np.isfinite(arr)).tolist()}")
         return arr
 
@@ -280,47 +315,46 @@ class RTAFilter:
         """
         xv = self._as_state_vector(x)
         uv = self._as_control(u_des)
-        try:
-            dt = float(dt)
-        except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"dt must be a number, got {dt!r}") from exc
-        if not (np.isfinite(dt) and dt > 0):
+        if dt.__class__ is not float:
+            try:
+                dt = float(dt)
+            except (TypeError, ValueError) as exc:
+                raise InvalidInputError(f"dt must be a number, got {dt!r}") from exc
+        if not (0.0 < dt < float("inf")):
             raise InvalidInputError(f"dt must be positive and finite, got {dt}")
-        flat, self._state = self._run(dt, xv, uv, self.params if p is None else p)
-        return self._unpack(np.asarray(flat))
+        flat = np.asarray(self._run(dt, xv, uv, self.params if p is None else p))
+        k = self._state_size
+        self._flat = flat[:k].copy()  # a view of the output buffer is slower to pass back in
+        return self._unpack(flat[k:])
 
     def _run(self, dt, x, u_des, p):
-        """One object-form step: ``(packed info, new state)``. Hybrid filters override this."""
-        return self._packed_step(dt)(self._state, x, u_des, p)
+        """One object-form step: the flat vector ``[new state, packed info]``. Hybrid filters override this."""
+        return self._packed_step(dt)(self._flat, x, u_des, p)
 
     def warmup(self, x, u_des, dt: float) -> None:
         """Compile for ``dt`` without changing the filter state."""
-        saved = self._state
+        saved = self._flat
         self.filter(x, u_des, dt)
-        self._state = saved
+        self._flat = saved
 
     def _unpack(self, flat: np.ndarray) -> FilterResult:
-        m = self.system.m
-        names = self.constraint_names
-        labels = self.row_labels
-        k, nc = len(labels), len(names)
-        u = flat[:m].copy()
-        intervening, status, fallback, mode, source = flat[m : m + 5]
-        o = m + 5
-        active_mask = flat[o : o + k] > 0.5
-        points = flat[o + k : o + 2 * k].astype(int)
-        h = flat[o + 2 * k : o + 2 * k + nc]
-        phi = flat[o + 2 * k + nc : o + 2 * k + 2 * nc]
+        su, sa, sp, sh, sphi = self._slices
+        m = su.stop
+        intervening, status, fallback, mode, source = flat[m : m + 5].tolist()
+        labels, names = self.row_labels, self.constraint_names
+        active_idx = np.flatnonzero(flat[sa] > 0.5)
+        if active_idx.size:
+            points = flat[sp][active_idx].astype(int).tolist()
+            active = tuple(labels[i] if j < 0 else f"{labels[i]}@{j}" for i, j in zip(active_idx.tolist(), points))
+        else:
+            active = ()
         mode_name = MODE_NAMES[int(mode)]
-        active = tuple(
-            lbl if j < 0 else f"{lbl}@{j}" for lbl, a, j in zip(labels, active_mask, points) if a
-        )
         return FilterResult(
-            u=u,
-            intervening=bool(intervening > 0.5),
+            u=flat[su].copy(),
+            intervening=intervening > 0.5,
             active=active,
-            values=dict(zip(names, h.tolist())),
-            phi=dict(zip(names, phi.tolist())),
+            values=dict(zip(names, flat[sh].tolist())),
+            phi=dict(zip(names, flat[sphi].tolist())),
             status=S.STATUS_NAMES[int(status)],
             fallback=mode_name if fallback > 0.5 else None,
             mode=mode_name,
@@ -333,12 +367,12 @@ class RTAFilter:
         names = self.constraint_names
         if name not in names:
             raise KeyError(f"unknown constraint {name!r}; known: {list(names)}")
-        self._state = self.with_enabled(self._state, name, enabled)
+        self.state = self.with_enabled(self.state, name, enabled)
 
     def with_enabled(self, state, name: str, enabled: bool):
         """Functional form of ``set_enabled``: a new state with the constraint switched."""
         idx = self.constraint_names.index(name)
-        return state._replace(enabled=state.enabled.at[idx].set(bool(enabled)))
+        return state._replace(enabled=jnp.asarray(state.enabled).at[idx].set(bool(enabled)))
 
 
 class FilterState(NamedTuple):

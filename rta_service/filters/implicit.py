@@ -208,17 +208,17 @@ class _Implicit(RTAFilter):
     def _run(self, dt, x, u_des, p):
         if not self._external:
             return super()._run(dt, x, u_des, p)
-        ext = self._host_trajectory(self._state, x, u_des, dt, p)
+        ext = self._host_trajectory(self.state, x, u_des, dt, p)
         fn = self._compiled_ext.get(dt)
         if fn is None:
 
-            def packed(state, x, u_des, p, ext):
-                u, state, info = self._core(state, x, u_des, dt, p, ext)
-                return pack_info(u, info), state
+            def packed(flat_state, x, u_des, p, ext):
+                u, state, info = self._core(self._unflatten_state(flat_state), x, u_des, dt, p, ext)
+                return jnp.concatenate([self._flat_state(state), pack_info(u, info)])
 
             fn = jax.jit(packed)
             self._compiled_ext[dt] = fn
-        return fn(self._state, x, u_des, p, ext)
+        return fn(self._flat, x, u_des, p, ext)
 
 
 class ImplicitSimplex(_Implicit):
