@@ -17,6 +17,8 @@ def _scenario(args):
     opts = {}
     if args.scenario == "inspection":
         opts = {"deputies": args.deputies, "hocbf": args.hocbf}
+        if args.margin is not None:
+            opts["margin"] = args.margin
     elif args.scenario == "integrator":
         opts = {"dim": args.dim}
     return get_scenario(args.scenario, **opts)
@@ -31,6 +33,8 @@ def _common(p):
     p.add_argument("--rta", default="explicit_asif", choices=KIND_CHOICES, help="RTA kind (default explicit_asif)")
     p.add_argument("--steps", type=int, default=None, help="number of steps (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--margin", type=float, default=None,
+                   help="inspection: sampling margin of the explicit h (default 1e-3; see docs/zoo.md)")
 
 
 def add_commands(sub) -> None:

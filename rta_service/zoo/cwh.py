@@ -104,7 +104,7 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
     def chief(x, p):
         z = own(x, p)
         r = jnp.linalg.norm(z[:3])
-        return sroot(2 * A_MAX * (r - R_COLLIDE)) + z[:3] @ z[3:6] / r
+        return sroot(2 * A_MAX * (r - R_COLLIDE - 20 * margin)) + z[:3] @ z[3:6] / r
 
     def chief_phi(x, p):
         return jnp.linalg.norm(own(x, p)[:3]) - R_COLLIDE
@@ -139,7 +139,7 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
         z = own(x, p)
         # distance to the rotating cone and its rate (the cone turns with θ̇ = −n)
         d, d_dot = jax.jvp(cone_distance, (z[:3], z[-1]), (z[3:6], jnp.asarray(-MEAN_MOTION)))
-        return sroot(2 * A_MAX * d) + d_dot
+        return sroot(2 * A_MAX * (d - 200 * margin)) + d_dot
 
     def sun_phi(x, p):
         z = own(x, p)
@@ -186,9 +186,20 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
     )
     constraints = inspection_constraints(N, hocbf, margin)
 
+    # Used only when the QP is infeasible (the constraints are invariant one at a time, not
+    # jointly): stop relative to the chief, cancelling the CWH drift of the own block.
+    A21, A22 = jnp.asarray(A1[3:, :3]), jnp.asarray(A1[3:, 3:])
+
+    def brake(x, p):
+        z = own(x, p)
+        return jnp.clip(MASS * (-A21 @ z[:3] - A22 @ z[3:6] - 0.1 * z[3:6]), -U_MAX, U_MAX)
+
+    backup = rta.BackupController.stateless(brake, name="brake")
+
     def factory(kind, p, **opts):
         if kind != "explicit_asif":
             raise ValueError(f"inspection supports explicit_asif, not {kind!r}")
+        opts.setdefault("backup", backup)
         return rta.ExplicitASIF(system, constraints, params=p, **opts)
 
     K = lqr_gain(A1, B1, 0.05 * np.eye(6), 1000.0 * np.eye(3))
