@@ -83,6 +83,11 @@ class Constraint:
             to its row with cost ``slack_weight·s²``. Larger weights mean
             higher priority. ``None`` (default) means hard.
         enabled: initial enable state; filters can switch it at run time.
+        row: optional custom barrier row ``row(x, p) -> (a, b)`` meaning
+            ``a·u ≥ b``, used by explicit ASIF instead of the autodiff row
+            (``h`` and φ are still evaluated and reported). For example a
+            multi-agent constraint whose agents share responsibility: each
+            agent's filter enforces only its own part of ``ḣ + α(h) ≥ 0``.
     """
 
     name: str
@@ -94,6 +99,7 @@ class Constraint:
     alphas: Sequence[Any] | None = None
     slack_weight: float | None = None
     enabled: bool = True
+    row: Callable | None = None
     _chain: tuple = field(init=False, repr=False)
     _recovery: Callable = field(init=False, repr=False)
 
@@ -146,8 +152,12 @@ class Constraint:
     def barrier_row(self, system, x, p):
         """Row ``(a, b)`` of the barrier condition ``a·u ≥ b`` at ``x``.
 
-        ``a = ∇ψ·g(x)``, ``b = −(∇ψ·f(x) + α(ψ))`` with ``ψ = ψr-1``.
+        ``a = ∇ψ·g(x)``, ``b = −(∇ψ·f(x) + α(ψ))`` with ``ψ = ψr-1``
+        (or the custom ``row``).
         """
+        if self.row is not None:
+            a, b = self.row(x, p)
+            return jnp.asarray(a, jnp.float64), jnp.asarray(b, jnp.float64)
         psi_val, grad = jax.value_and_grad(self.psi(system, p))(x)
         a = grad @ system.g(x, p)
         b = -(grad @ system.f(x, p) + self.strengthen(psi_val))

@@ -157,7 +157,8 @@ def _zoh_matrices(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, 
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A
     M[:n, n:] = B
-    E = np.asarray(jax.scipy.linalg.expm(jnp.asarray(M * dt)))
+    with jax.ensure_compile_time_eval():  # may be first called while tracing: compute eagerly
+        E = np.asarray(jax.scipy.linalg.expm(jnp.asarray(M * dt)))
     return E[:n, :n], E[:n, n:]
 
 

@@ -97,3 +97,13 @@ def test_names_must_be_unique(di):
         rta.ExplicitASIF(di, [c, rta.Constraint("a", lambda x, p: x[1])])
     with pytest.raises(ValueError, match="non-empty string"):
         rta.Constraint("", lambda x, p: x[0])
+
+
+def test_custom_row_replaces_the_autodiff_row_but_values_are_still_reported(di):
+    # responsibility sharing: this filter enforces only half of the strengthening term
+    h = lambda x, p: WALL - x[0] - x[1]  # noqa: E731
+    c = rta.Constraint("shared", h, alpha=1.0, row=lambda x, p: (jnp.array([-1.0]), x[1] - 0.5 * h(x, p)))
+    asif = rta.ExplicitASIF(di, [c])
+    res = asif.filter(np.array([9.0, 0.5]), np.array([1.0]), 0.1)
+    assert res.u[0] == pytest.approx(-(0.5 - 0.5 * 0.5))
+    assert res.values["shared"] == pytest.approx(0.5)

@@ -92,3 +92,9 @@ def test_stateful_backup_rollout_carries_controller_state(di):
     traj = jax.jit(lambda x0: di.rollout(x0, integ, integ.initial_state(), 10, 0.1))(jnp.array([0.0, 1.0]))
     assert traj.cs.shape == (11,)
     assert traj.cs[0] == 0.0 and traj.cs[-1] > 0.0
+
+
+def test_exact_discretisation_first_requested_inside_a_trace():
+    s = rta.LinearSystem([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]])
+    x = jax.jit(lambda x: s.step(x, jnp.ones(1), 0.1))(jnp.zeros(2))
+    np.testing.assert_allclose(x, [0.005, 0.1], rtol=1e-12)
