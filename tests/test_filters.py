@@ -189,3 +189,15 @@ def test_functional_form_vmaps_over_agents_and_scans_over_time():
     assert float((WALL - pos).min()) > -1e-6
     assert float(jnp.abs(u).max()) <= 1.0
     assert int((status == rta.status.OK).sum()) > 800  # the QP answer is used nearly always
+
+
+def test_rta_state_maps_the_input_inside_the_graph():
+    # the caller's state is [velocity, position]; the filter's model is [position, velocity]
+    swap = lambda x, p: x[jnp.array([1, 0])]  # noqa: E731
+    plain, swapped = wall_asif(), wall_asif(rta_state=swap)
+    a = plain.filter(np.array([9.0, 1.1]), np.array([1.0]), 0.1)
+    b = swapped.filter(np.array([1.1, 9.0]), np.array([1.0]), 0.1)
+    np.testing.assert_allclose(a.u, b.u)
+    assert a.values == b.values
+    u, _, _ = jax.jit(swapped.step, static_argnums=3)(swapped.init(), jnp.array([1.1, 9.0]), jnp.array([1.0]), 0.1)
+    np.testing.assert_allclose(u, a.u)

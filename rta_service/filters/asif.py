@@ -50,6 +50,9 @@ class ExplicitASIF(RTAFilter):
         backend: QP backend, ``"jax"`` (in-graph) or ``"osqp"``.
         params: default parameter pytree (defaults to ``system.params``).
         state_converter: maps a user state object to the state vector (object form).
+        rta_state: optional in-graph map ``rta_state(x, p) -> x_rta`` (same size) from the
+            filter's input state to the RTA state its model and constraints use (e.g. a
+            permutation putting this agent's block first). Pure JAX.
         probe_states: extra states at which HOCBF relative degrees are checked.
         qp_options: keyword options for the QP backend.
     """
@@ -65,6 +68,7 @@ class ExplicitASIF(RTAFilter):
         backend: str = "jax",
         params: Any = None,
         state_converter: Callable | None = None,
+        rta_state: Callable | None = None,
         probe_states=None,
         qp_options: dict | None = None,
     ):
@@ -84,6 +88,7 @@ class ExplicitASIF(RTAFilter):
         self.backend = backend
         self.params = system.params if params is None else params
         self.state_converter = state_converter
+        self.rta_state = rta_state
         self.qp_options = dict(qp_options or {})
         self._layout = slack_layout([c.slack_weight for c in self.constraints] + [None] * len(self.rows))
         for c in self.constraints:
@@ -123,6 +128,7 @@ class ExplicitASIF(RTAFilter):
 
     def step(self, state, x, u_des, dt, p=None):
         p = self.params if p is None else p
+        x = self._to_rta(x, p)
         x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
         A, b, h, phi = self.barrier_rows(state, x_in, p)
         qp = solve_safety_qp(self.system, u_in, A, b, self._layout, self.backend, self.qp_options)

@@ -198,6 +198,17 @@ class RTAFilter:
     system: Any
     params: Any
     state_converter: Callable[[Any], np.ndarray] | None = None
+    rta_state: Callable[[jax.Array, Any], jax.Array] | None = None
+
+    def _to_rta(self, x, p):
+        """The RTA state the constraints and dynamics see: ``rta_state(x, p)`` (in the graph), or ``x``.
+
+        Mapping once here, rather than inside every constraint, keeps index
+        shuffles (e.g. "this agent's block first") out of the autodiff of each
+        constraint, where they become scatters.
+        """
+        x = jnp.asarray(x, jnp.float64)
+        return x if self.rta_state is None else jnp.asarray(self.rta_state(x, p), jnp.float64)
 
     # -- functional core (subclasses) ------------------------------------
     def init(self, c0=None):  # pragma: no cover - interface

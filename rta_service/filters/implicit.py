@@ -112,6 +112,7 @@ class _Implicit(RTAFilter):
         fail_safe=None,
         params: Any = None,
         state_converter: Callable | None = None,
+        rta_state: Callable | None = None,
     ):
         if backup is None:
             raise ValueError(f"{type(self).__name__} needs a backup controller")
@@ -135,7 +136,9 @@ class _Implicit(RTAFilter):
         )
         self.params = system.params if params is None else params
         self.state_converter = state_converter
+        self.rta_state = rta_state
         self._external = not getattr(self.propagator, "is_jax", False)
+        self._rta_host = jax.jit(lambda x, p: self._to_rta(x, p))
         self._compiled_ext: dict[float, Callable] = {}
 
     @property
@@ -177,6 +180,8 @@ class _Implicit(RTAFilter):
         return xs, cs, jnp.where(ok, SOURCE_EXTERNAL, SOURCE_MODEL_FALLBACK).astype(jnp.int32)
 
     def _host_trajectory(self, state, x, u_des, dt, p):
+        if self.rta_state is not None:
+            x = self._rta_host(x, p)
         x = np.asarray(x, np.float64)
         u_try = np.clip(np.asarray(u_des, np.float64), self.system.control_lower, self.system.control_upper)
         try:
@@ -240,6 +245,7 @@ class ImplicitSimplex(_Implicit):
         model: JAX model used when the external propagator fails (default ``system``).
         backup_set: optional constraint required at the final trajectory point.
         latch_steps: steps to stay on the backup after a switch.
+        rta_state: as for :class:`~rta_service.ExplicitASIF`.
     """
 
     def __init__(self, system, constraints, backup, *, latch_steps: int = 0, **kw):
@@ -259,6 +265,7 @@ class ImplicitSimplex(_Implicit):
         return self.propagator.step(x, u_try, dt, p)
 
     def _core(self, state, x, u_des, dt, p, ext):
+        x = self._to_rta(x, p)
         x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
         u_try = self.system.clip(u_in)
         xs, _, source = self._trajectory(state, x_in, u_try, dt, p, ext)
@@ -377,6 +384,7 @@ class ImplicitASIF(_Implicit):
         return (x_plus - x - Bd @ u_try) / dt, Bd / dt
 
     def _core(self, state, x, u_des, dt, p, ext):
+        x = self._to_rta(x, p)
         x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
         u_try = self.system.clip(u_in)
         xs, cs, source = self._trajectory(state, x_in, u_try, dt, p, ext)

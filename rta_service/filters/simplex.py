@@ -64,7 +64,7 @@ class ExplicitSimplex(RTAFilter):
         latch_steps: steps to stay on the backup after a switch (0 = none).
         propagator: next-state model; defaults to ``system`` (RK4 or exact).
         fail_safe: action when even the backup fails (non-finite).
-        params, state_converter: as for :class:`ExplicitASIF`.
+        params, state_converter, rta_state: as for :class:`ExplicitASIF`.
     """
 
     def __init__(
@@ -78,6 +78,7 @@ class ExplicitSimplex(RTAFilter):
         fail_safe=None,
         params: Any = None,
         state_converter: Callable | None = None,
+        rta_state: Callable | None = None,
     ):
         if backup is None:
             raise ValueError("ExplicitSimplex needs a backup controller")
@@ -96,6 +97,7 @@ class ExplicitSimplex(RTAFilter):
         )
         self.params = system.params if params is None else params
         self.state_converter = state_converter
+        self.rta_state = rta_state
         self._object_setup()
 
     @property
@@ -111,6 +113,7 @@ class ExplicitSimplex(RTAFilter):
 
     def step(self, state, x, u_des, dt, p=None):
         p = self.params if p is None else p
+        x = self._to_rta(x, p)
         x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
         u_try = self.system.clip(u_in)
         h, phi = constraint_values(self.constraints, x_in, p)
