@@ -1,0 +1,161 @@
+"""Implicit ASIF / implicit Simplex on FMU trajectories: docking-3d with the FMU as propagator and as plant.
+
+One argument changes (``propagator=fmu_prop``): backup trajectories come from
+the FMU, sensitivities from the JAX model along them. Runs are 2000 steps of
+docking-3d with the scenario's backup window (60 steps of 1 s): about 1.3 ms
+per filter call, 3 s per run on the 2-core machines.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("fmpy")
+
+from rta_service.cosim import run_local  # noqa: E402
+from rta_service.fmu import build_fmu, cwh_propagator  # noqa: E402
+from rta_service.zoo import get_scenario  # noqa: E402
+
+STEPS = 2000
+KINDS = ["implicit_asif", "implicit_simplex"]
+
+
+@pytest.fixture(scope="module")
+def fmu_path(tmp_path_factory):
+    return build_fmu(tmp_path_factory.mktemp("fmu-filters"))
+
+
+@pytest.fixture(scope="module")
+def docking():
+    return get_scenario("docking-3d")
+
+
+class StepFault:
+    """Fault injection at the FMI level: the ``at``-th ``fmi2DoStep`` after arming returns fmi2Error."""
+
+    def __init__(self, prop):
+        self.real = prop._f_step
+        self.countdown = 0
+        self.fired = 0
+        prop._f_step = self
+
+    def arm(self, at: int):
+        self.countdown = int(at)
+
+    def __call__(self, comp, t, h, flag):
+        if self.countdown:
+            self.countdown -= 1
+            if self.countdown == 0:
+                self.fired += 1
+                return 3  # fmi2Error
+        return self.real(comp, t, h, flag)
+
+
+def _check_safe(summary):
+    assert summary["violations"] == 0
+    assert min(summary["min_phi"].values()) >= 0.0
+    assert summary["steps"] == STEPS
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_fmu_trajectories_keep_docking_safe(docking, fmu_path, kind):
+    res = run_local(docking, kind, fmu=fmu_path, steps=STEPS)
+    s = res.summary()
+    _check_safe(s)
+    assert s["trajectory"] == {"external": STEPS}  # every backup trajectory came from the FMU
+    assert s["propagator_mode"] == "rewind"
+    assert s["interventions"] > 100  # the aggressive primary really needed the filter
+    # same mass: the FMU and the JAX model agree to rounding (both exact ZOH)
+    mm = s["model_mismatch"]
+    assert mm["one_step"]["position_m"]["max"] < 1e-9
+    assert mm["backup_trajectory"]["max_position_m"]["max"] < 1e-8
+    assert np.linalg.norm(res.xs[-1, :3]) < 100.0  # it docked (got close), not just stopped far out
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_mass_mismatch_stays_safe_and_is_reported(docking, fmu_path, kind):
+    res = run_local(docking, kind, fmu=fmu_path, steps=STEPS, plant_mass=13.2)  # FMU 13.2 kg, JAX model 12 kg
+    s = res.summary()
+    _check_safe(s)
+    assert s["trajectory"] == {"external": STEPS}
+    mm = s["model_mismatch"]
+    assert mm["plant_mass"] == 13.2 and mm["propagator_mass"] == 13.2 and mm["model_mass"] == 12.0
+    # full thrust for 1 s: |Δv| = (1/12 − 1/13.2)·|u| ≈ 7.6e-3 m/s per axis
+    assert 1e-3 < mm["one_step"]["velocity_mps"]["max"] < 0.02
+    traj = mm["backup_trajectory"]
+    assert traj["horizon_steps"] == 60 and traj["max_position_m"]["n"] == STEPS
+    assert traj["max_position_m"]["max"] > 0.1  # the FMU's backup trajectory really differs from the model's
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_one_argument_changes_the_trajectory_source(docking, fmu_path, kind):
+    prop = cwh_propagator(fmu_path.parent)
+    try:
+        f_jax = docking.make_filter("deputy", kind)
+        f_fmu = docking.make_filter("deputy", kind, propagator=prop)
+        rng = np.random.default_rng(3)
+        for _ in range(5):
+            x = np.concatenate([rng.uniform(-800, 800, 3), rng.uniform(-0.5, 0.5, 3)])
+            u_des = rng.uniform(-1, 1, 3)
+            a, b = f_jax.filter(x, u_des, 1.0), f_fmu.filter(x, u_des, 1.0)
+            assert a.trajectory == "jax" and b.trajectory == "external"
+            assert a.intervening == b.intervening and a.status == b.status
+            np.testing.assert_allclose(b.u, a.u, atol=1e-6)
+    finally:
+        prop.close()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_rollout_failure_uses_the_model_for_that_call_then_retries(docking, fmu_path, kind):
+    prop = cwh_propagator(fmu_path.parent)
+    fault = StepFault(prop)
+    try:
+        f = docking.make_filter("deputy", kind, propagator=prop)
+        f_jax = docking.make_filter("deputy", kind)
+        x = np.array([300.0, 200.0, 100.0, -0.6, -0.5, -0.4])
+        u_des = np.array([-1.0, -1.0, -1.0])
+        assert f.filter(x, u_des, 1.0).trajectory == "external"
+        fault.arm(30)  # mid-rollout
+        r = f.filter(x, u_des, 1.0)
+        assert fault.fired == 1
+        assert r.trajectory == "model_fallback"
+        assert "fmi2DoStep" in prop.last_error
+        ref = f_jax.filter(x, u_des, 1.0)  # the JAX model stood in: same decision as the pure-JAX filter
+        assert r.status == ref.status and r.intervening == ref.intervening
+        np.testing.assert_allclose(r.u, ref.u, atol=1e-9)
+        again = f.filter(x, u_des, 1.0)
+        assert again.trajectory == "external" and prop.last_ok
+        np.testing.assert_allclose(again.u, ref.u, atol=1e-6)
+    finally:
+        prop.close()
+
+
+def test_intermittent_failures_in_a_closed_loop_stay_safe(docking, fmu_path):
+    faults = []
+
+    def hook(prop):
+        faults.append(StepFault(prop))
+        return prop
+
+    class Every:
+        """Arms the fault on every 50th rollout."""
+
+        def __init__(self, inner):
+            self.inner, self.calls = inner, 0
+            self.is_jax = False
+
+        def step(self, *a):
+            return self.inner.step(*a)
+
+        def rollout(self, *a):
+            self.calls += 1
+            if self.calls % 50 == 0:
+                faults[-1].arm(10)
+            return self.inner.rollout(*a)
+
+    res = run_local(docking, "implicit_asif", fmu=fmu_path, steps=500, propagator_hook=lambda p: Every(hook(p)))
+    s = res.summary()
+    assert s["violations"] == 0 and min(s["min_phi"].values()) >= 0
+    assert s["trajectory"] == {"external": 490, "model_fallback": 10}
+    assert faults[-1].fired == 10
