@@ -89,17 +89,47 @@ def cone_distance(pos, theta):
     return jnp.where(gap < np.pi / 2, r * jnp.sin(gap), r)
 
 
-SAMPLING_MARGIN = 1e-3  # tightening of the speed/velocity h against zero-order-hold sampling error
+SAMPLING_MARGIN = 0.0  # optional extra tightening of the chief/sun/speed/velocity h (0: the reference h)
 
 
-def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING_MARGIN) -> list[rta.Constraint]:
+def _zoh_bounds(z, dt):
+    """Bounds over one zero-order-hold step from the own 6-state ``z`` (any admissible ``u``).
+
+    ``a_b``: bound on the acceleration ``‖a‖ = ‖A21 p + A22 v + u/m‖`` (``‖u‖ ≤ √3·u_max`` in the
+    box); ``rho``: bound on how far ``v(s)`` strays from the straight line ``v + s·a(0)`` for
+    ``s ∈ [0, dt]``, ``½·dt²·sup‖ȧ‖`` with ``ȧ = A21 v + A22 a`` (``u`` is held):
+    ``‖A21‖ = 3n²``, ``‖A22‖ = 2n``.
+    """
+    n = MEAN_MOTION
+    p, v = z[:3], z[3:6]
+    a0 = jnp.array([3 * n**2 * p[0] + 2 * n * v[1], -2 * n * v[0], -(n**2) * p[2]])
+    # ‖a0(s) − a0(0)‖ ≤ s·(3n²‖v(s)‖ + 2n‖a(s)‖), with the generous ‖a‖ ≤ 0.2 m/s² inside the bound
+    a_b = jnp.linalg.norm(a0) + np.sqrt(3.0) * U_MAX / MASS + dt * (3 * n**2 * (jnp.linalg.norm(v) + 0.2 * dt) + 2 * n * 0.2)
+    adot_b = 3 * n**2 * (jnp.linalg.norm(v) + dt * a_b) + 2 * n * a_b
+    return a0, a_b, 0.5 * dt**2 * adot_b
+
+
+def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING_MARGIN,
+                           dt: float = 1.0) -> list[rta.Constraint]:
     """The ten (for N = 5) constraints of one deputy, over the reordered full state.
 
-    ``margin`` shrinks the speed and velocity-limit h by a constant (a smaller
-    limit, still control invariant; φ keeps the true limit): the continuous
-    CBF condition enforced at 1 s samples lets those two constraints overshoot
-    by ~1e-4 between samples. ``margin=0`` gives the reference run's h exactly.
+    h and φ are the reference forms of the table (``margin`` > 0 tightens them by a constant;
+    0, the default, gives the reference h exactly). Three rows are custom (``row=``):
+
+    - ``deputy_collision_k``: decentralised responsibility sharing (Wang, Ames & Egerstedt 2017).
+      h is symmetric and already assumes both deputies brake (``4·a_max``); this deputy enforces
+      only its own half, ``∇_{x_i}h·(A x_i + B u_i) + ½·α(h) ≥ 0``; the other deputy's filter
+      enforces the mirror half, so together ``ḣ + α(h) ≥ 0`` whatever both do.
+    - ``dynamic_speed`` and ``velocity_*``: the continuous CBF row, tightened (never loosened)
+      by a sampled-data row that keeps φ ≥ 0 over the whole 1 s zero-order-hold step
+      (derivation in docs/zoo.md, "Sampled data"). Both rows have the same direction in u,
+      so one row with the larger right-hand side enforces both.
     """
+    A1, _ = cwh_matrices(3)
+    A1j = jnp.asarray(A1)
+    dep_alpha = rta.PolynomialAlpha(0.01, 0.001)
+    speed_alpha = rta.PolynomialAlpha(0.1, 0.1)
+    vel_alpha = rta.PolynomialAlpha(0.1, 0.01)
 
     def chief(x, p):
         z = own(x, p)
@@ -114,26 +144,51 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
     else:
         cs = [rta.Constraint("chief_collision", chief, alpha=(0.01, 0.001), phi=chief_phi)]
 
+    def pair_h(zi, zj):
+        dp, dv = zi[:3] - zj[:3], zi[3:6] - zj[3:6]
+        d = jnp.linalg.norm(dp)
+        return sroot(4 * A_MAX * (d - R_COLLIDE)) + dp @ dv / d
+
     for k in range(1, N):  # the k-th next deputy (cyclically)
         def dep(x, p, k=k):
             z = own(x, p)
-            dp, dv = z[:3] - z[6 * k : 6 * k + 3], z[3:6] - z[6 * k + 3 : 6 * k + 6]
-            d = jnp.linalg.norm(dp)
-            return sroot(4 * A_MAX * (d - R_COLLIDE)) + dp @ dv / d
+            return pair_h(z[:6], z[6 * k : 6 * k + 6])
 
         def dep_phi(x, p, k=k):
             z = own(x, p)
             return jnp.linalg.norm(z[:3] - z[6 * k : 6 * k + 3]) - R_COLLIDE
 
-        cs.append(rta.Constraint(f"deputy_collision_{k}", dep, alpha=(0.01, 0.001), phi=dep_phi))
+        def dep_row(x, p, k=k):
+            z = own(x, p)
+            zi, zj = z[:6], z[6 * k : 6 * k + 6]
+            val, gi = jax.value_and_grad(pair_h)(zi, zj)  # own block's gradient only
+            return gi[3:6] / MASS, -(gi @ (A1j @ zi) + 0.5 * dep_alpha(val))
+
+        cs.append(rta.Constraint(f"deputy_collision_{k}", dep, alpha=dep_alpha, phi=dep_phi, row=dep_row))
 
     def speed(x, p):
         z = own(x, p)
         return V0 + V1 * jnp.linalg.norm(z[:3]) - snorm(z[3:6])
 
-    cs.append(rta.Constraint(
-        "dynamic_speed", lambda x, p: speed(x, p) - margin, alpha=(0.1, 0.1), phi=speed
-    ))
+    def speed_h(x, p):
+        return speed(x, p) - margin
+
+    def speed_row(x, p):
+        z = own(x, p)
+        pos, v = z[:3], z[3:6]
+        r, s = jnp.linalg.norm(pos), snorm(v)
+        a0, a_b, rho = _zoh_bounds(z, dt)
+        h = speed_h(x, p)
+        # continuous CBF: ḣ = v1·p̂·v − v·(a0 + u/m)/s ≥ −α(h)
+        a = -v / (s * MASS)
+        b_cbf = -(V1 * pos @ v / r - v @ a0 / s + speed_alpha(h))
+        # sampled data: ‖v + dt·a(0)‖² ≤ C², C = v0 + v1(r + dt·ṙ) − ½dt²·v1·a_b − rho − margin
+        C = jnp.maximum(V0 + V1 * (r + dt * pos @ v / r) - 0.5 * dt**2 * V1 * a_b - rho - margin, 0.0)
+        # ‖v‖² + 2dt·v·a0 + (2dt/m)·v·u + dt²·a_b² ≤ C²  ⇔  a·u ≥ b_dt (same a, scaled by s/(2dt))
+        b_dt = (v @ v + 2 * dt * v @ a0 + dt**2 * a_b**2 - C**2) * s / (2 * dt)
+        return a, jnp.maximum(b_cbf, b_dt)
+
+    cs.append(rta.Constraint("dynamic_speed", speed_h, alpha=speed_alpha, phi=speed, row=speed_row))
 
     def sun(x, p):
         z = own(x, p)
@@ -150,9 +205,23 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
         def vel(x, p, k=k):
             return V_MAX**2 - own(x, p)[3 + k] ** 2
 
-        cs.append(rta.Constraint(
-            f"velocity_{axis}", lambda x, p, vel=vel: vel(x, p) - margin, alpha=(0.1, 0.01), phi=vel
-        ))
+        def vel_h(x, p, k=k):
+            return vel(x, p) - margin
+
+        def vel_row(x, p, k=k):
+            z = own(x, p)
+            vk = z[3 + k]
+            a0, _, rho = _zoh_bounds(z, dt)
+            e = jnp.zeros(3).at[k].set(1.0)
+            # continuous CBF: ḣ = −2·v_k·(a0_k + u_k/m) ≥ −α(h)
+            a = -2 * vk * e / MASS
+            b_cbf = 2 * vk * a0[k] - vel_alpha(vel_h(x, p))
+            # sampled data (exact up to rho, linear in u): σ·(v_k + dt·a_k(0)) ≤ V' = √(V² − margin) − rho
+            sig, vlim = jnp.sign(vk), jnp.sqrt(V_MAX**2 - margin) - rho
+            b_dt = 2 * jnp.abs(vk) * (jnp.abs(vk) + sig * dt * a0[k] - vlim) / dt
+            return a, jnp.maximum(b_cbf, b_dt)
+
+        cs.append(rta.Constraint(f"velocity_{axis}", vel_h, alpha=vel_alpha, phi=vel, row=vel_row))
     return cs
 
 
@@ -184,7 +253,7 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
     system = rta.ControlAffineSystem(
         f=lambda x, p: Aj @ x + cj, g=lambda x, p: p["G"], u_min=-U_MAX, u_max=U_MAX, params=params[0], n=n_full
     )
-    constraints = inspection_constraints(N, hocbf, margin)
+    constraints = inspection_constraints(N, hocbf, margin, dt=1.0)
 
     # Used only when the QP is infeasible (the constraints are invariant one at a time, not
     # jointly): stop relative to the chief, cancelling the CWH drift of the own block.
@@ -214,7 +283,9 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
         return xp.clip(-(X - target) @ K.T, -U_MAX, U_MAX)
 
     def sampler(rng, count):
-        pos = rng.uniform(-1000, 1000, size=(count, N, 3))
+        # positions uniform in the ball ‖p‖ ≤ r_max (a_max, hence every h, is derived for r ≤ r_max)
+        d = rng.normal(size=(count, N, 3))
+        pos = d / np.linalg.norm(d, axis=2, keepdims=True) * R_MAX * rng.uniform(size=(count, N, 1)) ** (1 / 3)
         vel = rng.uniform(-0.5, 0.5, size=(count, N, 3))
         th = rng.uniform(0, 2 * np.pi, size=(count, 1))
         return np.concatenate([np.concatenate([pos, vel], axis=2).reshape(count, -1), th], axis=1)
