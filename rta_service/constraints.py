@@ -155,13 +155,26 @@ class Constraint:
         ``a = ∇ψ·g(x)``, ``b = −(∇ψ·f(x) + α(ψ))`` with ``ψ = ψr-1``
         (or the custom ``row``).
         """
+        a, b, _, _ = self.row_and_values(system, x, p, system.f(x, p), system.g(x, p))
+        return a, b
+
+    def row_and_values(self, system, x, p, fx, gx):
+        """``(a, b, h, φ)`` at ``x`` given ``f(x)``, ``g(x)``: the row and the reported values.
+
+        Shares work between them: for relative degree 1 the row's ψ is h, and
+        φ defaults to h.
+        """
         if self.row is not None:
             a, b = self.row(x, p)
-            return jnp.asarray(a, jnp.float64), jnp.asarray(b, jnp.float64)
-        psi_val, grad = jax.value_and_grad(self.psi(system, p))(x)
-        a = grad @ system.g(x, p)
-        b = -(grad @ system.f(x, p) + self.strengthen(psi_val))
-        return a, b
+            a, b = jnp.asarray(a, jnp.float64), jnp.asarray(b, jnp.float64)
+            h = self.value(x, p)
+        else:
+            psi_val, grad = jax.value_and_grad(self.psi(system, p))(x)
+            a = grad @ gx
+            b = -(grad @ fx + self.strengthen(psi_val))
+            h = psi_val if self.relative_degree == 1 else self.value(x, p)
+        phi = h if self.phi is None else self.monitor(x, p)
+        return a, b, h, phi
 
     # -- checks ----------------------------------------------------------
     def check_relative_degree(self, system, p, probes) -> None:

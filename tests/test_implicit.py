@@ -215,3 +215,19 @@ def test_a_failing_simulator_falls_back_to_the_model_for_one_call():
     res = ias.filter(x, np.array([1.0]), DT)
     assert res.trajectory == "model_fallback" and res.status == "ok"
     assert ias.filter(x, np.array([1.0]), DT).trajectory == "external"
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("kind", ["implicit_simplex", "implicit_asif"])
+def test_cwh_docking_runs_2000_steps_safely(kind, dim):
+    # CWH docking with a stop-LQR backup and the distance-dependent speed limit (the zoo's scenario)
+    from rta_service.sim import simulate_scan
+    from rta_service.zoo import get_scenario
+
+    res = simulate_scan(get_scenario(f"docking-{dim}d"), kind=kind, steps=2000)
+    s = res.summary()
+    assert s["steps"] == 2000
+    assert s["violations"] == 0, s["min_phi"]
+    assert min(s["min_phi"].values()) >= 0.0
+    assert s["interventions"] > 100  # the aggressive primary really was filtered
+    assert float(np.abs(res.us).max()) <= 1.0 + 1e-12

@@ -108,22 +108,24 @@ class ExplicitASIF(RTAFilter):
 
     def barrier_rows(self, state, x, p):
         """``(A, b, h, phi)``: the QP rows (disabled ones with ``b = -inf``) and the constraint values."""
-        rows_a, rows_b = [], []
+        fx, gx = self.system.f(x, p), self.system.g(x, p)
+        rows_a, rows_b, hs, phis = [], [], [], []
         for c in self.constraints:
-            a, b = c.barrier_row(self.system, x, p)
+            a, b, h, phi = c.row_and_values(self.system, x, p, fx, gx)
             rows_a.append(a)
             rows_b.append(b)
+            hs.append(h)
+            phis.append(phi)
         for r in self.rows:
             a, b = r.row(x, p)
             rows_a.append(a)
             rows_b.append(b)
         A = jnp.stack(rows_a)
         b = jnp.stack(rows_b)
-        nc = len(self.constraints)
         enabled = jnp.concatenate([state.enabled, jnp.ones(len(self.rows), bool)])
         b = jnp.where(enabled, b, -jnp.inf)
-        h = jnp.stack([c.value(x, p) for c in self.constraints]) if nc else jnp.zeros(0)
-        phi = jnp.stack([c.monitor(x, p) for c in self.constraints]) if nc else jnp.zeros(0)
+        h = jnp.stack(hs) if hs else jnp.zeros(0)
+        phi = jnp.stack(phis) if phis else jnp.zeros(0)
         return A, b, h, phi
 
     def step(self, state, x, u_des, dt, p=None):
