@@ -18,7 +18,6 @@ from rta_service.filters.base import (
     RTAFilter,
     decide,
     default_fail_safe,
-    initial_state,
     prepare_inputs,
 )
 from rta_service.filters.safety_qp import slack_layout, solve_safety_qp
@@ -78,7 +77,7 @@ class ExplicitASIF(RTAFilter):
         if not self.constraints and not self.rows:
             raise ValueError("ExplicitASIF needs at least one constraint or row")
         self._names = unique_names(self.constraints, "constraint")
-        self._row_labels = self._names + unique_names(self.rows, "row")
+        self._labels = self._names + unique_names(self.rows, "row")
         if set(self._names) & {r.name for r in self.rows}:
             raise ValueError("constraint and row names must not overlap")
         self.backup = backup
@@ -94,17 +93,6 @@ class ExplicitASIF(RTAFilter):
         for c in self.constraints:
             c.check_relative_degree(system, self.params, probe_states_for(system, probe_states))
         self._object_setup()
-
-    @property
-    def constraint_names(self) -> tuple[str, ...]:
-        return self._names
-
-    @property
-    def row_labels(self) -> tuple[str, ...]:
-        return self._row_labels
-
-    def init(self, c0=None):
-        return initial_state(self.constraints, self.backup, c0)
 
     def barrier_rows(self, state, x, p):
         """``(A, b, h, phi)``: the QP rows (disabled ones with ``b = -inf``) and the constraint values."""
@@ -136,7 +124,7 @@ class ExplicitASIF(RTAFilter):
         qp = solve_safety_qp(self.system, u_in, A, b, self._layout, self.backend, self.qp_options)
         status = jnp.where(finite, qp.status, S.INVALID_INPUT)
         d = decide(self.system, jnp.asarray(u_des, jnp.float64), qp.u, status, MODE_QP, self.backup, self.fail_safe, jnp.asarray(x, jnp.float64), state.c, p)
-        k = len(self._row_labels)
+        k = len(self._labels)
         info = FilterInfo(
             d.intervening, qp.active & (status == S.OK), h, phi, d.status, d.fallback, d.mode,
             jnp.full(k, -1, jnp.int32), jnp.int32(SOURCE_NONE),

@@ -123,6 +123,19 @@ class FilterResult:
         }
 
 
+def _checked_vector(value, size: int, what: str) -> np.ndarray:
+    """``value`` as a float64 vector of ``size``, or an ``InvalidInputError`` that says what is wrong."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{what} must be numeric, got {type(value).__name__}: {exc}") from exc
+    if arr.shape != (size,):
+        raise InvalidInputError(f"{what} must have shape ({size},), got {arr.shape}")
+    if not np.isfinite(arr.sum()) and not np.all(np.isfinite(arr)):  # the sum is the cheap first check
+        raise InvalidInputError(f"{what} contains NaN/inf at indices {np.flatnonzero(~np.isfinite(arr)).tolist()}")
+    return arr
+
+
 def pack_info(u, info: FilterInfo) -> jax.Array:
     """One flat float64 vector for the object form: one device-to-host transfer per call."""
     return jnp.concatenate(
@@ -211,19 +224,25 @@ class RTAFilter:
         return x if self.rta_state is None else jnp.asarray(self.rta_state(x, p), jnp.float64)
 
     # -- functional core (subclasses) ------------------------------------
-    def init(self, c0=None):  # pragma: no cover - interface
-        raise NotImplementedError
+    # Subclasses set ``_names`` (constraint names) and ``_labels`` (reported QP rows),
+    # and ``constraints`` / ``backup`` for the default ``init``.
+    _names: tuple[str, ...] = ()
+    _labels: tuple[str, ...] = ()
+
+    def init(self, c0=None):
+        """A fresh filter state (constraints enabled as declared, the backup's initial state or ``c0``)."""
+        return initial_state(self.constraints, getattr(self, "backup", None), c0)
 
     def step(self, state, x, u_des, dt, p=None):  # pragma: no cover - interface
         raise NotImplementedError
 
     @property
-    def constraint_names(self) -> tuple[str, ...]:  # pragma: no cover - interface
-        raise NotImplementedError
+    def constraint_names(self) -> tuple[str, ...]:
+        return self._names
 
     @property
-    def row_labels(self) -> tuple[str, ...]:  # pragma: no cover - interface
-        raise NotImplementedError
+    def row_labels(self) -> tuple[str, ...]:
+        return self._labels
 
     # -- object form -----------------------------------------------------
     # The object form keeps the filter state on the host as numpy leaves and gets
@@ -289,28 +308,10 @@ class RTAFilter:
     def _as_state_vector(self, x) -> np.ndarray:
         if self.state_converter is not None:
             x = self.state_converter(x)
-        try:
-            arr = np.asarray(x, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"state must be numeric, got {type(x).__name__}: {exc}") from exc
-        n = self.system.n
-        if arr.shape != (n,):
-            raise InvalidInputError(f"state must have shape ({n},), got {arr.shape}")
-        if not np.isfinite(arr.sum()) and not np.all(np.isfinite(arr)):
-            raise InvalidInputError(f"state contains NaN/inf at indices {np.flatnonzero(~np.isfinite(arr)).tolist()}")
-        return arr
+        return _checked_vector(x, self.system.n, "state")
 
     def _as_control(self, u_des) -> np.ndarray:
-        try:
-            arr = np.asarray(u_des, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"u_des must be numeric: {exc}") from exc
-        m = self.system.m
-        if arr.shape != (m,):
-            raise InvalidInputError(f"u_des must have shape ({m},), got {arr.shape}")
-        if not np.isfinite(arr.sum()) and not np.all(np.isfinite(arr)):
-            raise InvalidInputError(f"u_des contains NaN/inf at indices {np.flatnonzero(~np.isfinite(arr)).tolist()}")
-        return arr
+        return _checked_vector(u_des, self.system.m, "u_des")
 
     def filter(self, x, u_des, dt: float, p=None) -> FilterResult:
         """Return a safe action for state ``x`` and desired command ``u_des``.

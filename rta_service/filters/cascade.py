@@ -38,14 +38,6 @@ class Cascade(RTAFilter):
         self._labels = tuple(f"{k}.{n}" for k, f in enumerate(self.filters) for n in f.row_labels)
         self._object_setup()
 
-    @property
-    def constraint_names(self) -> tuple[str, ...]:
-        return self._names
-
-    @property
-    def row_labels(self) -> tuple[str, ...]:
-        return self._labels
-
     def init(self, c0=None):
         c0 = (None,) * len(self.filters) if c0 is None else c0
         return tuple(f.init(c) for f, c in zip(self.filters, c0))

@@ -35,7 +35,6 @@ from rta_service.filters.base import (
     RTAFilter,
     decide,
     default_fail_safe,
-    initial_state,
     pack_info,
     prepare_inputs,
 )
@@ -140,13 +139,6 @@ class _Implicit(RTAFilter):
         self._external = not getattr(self.propagator, "is_jax", False)
         self._rta_host = jax.jit(lambda x, p: self._to_rta(x, p))
         self._compiled_ext: dict[float, Callable] = {}
-
-    @property
-    def constraint_names(self) -> tuple[str, ...]:
-        return self._names
-
-    def init(self, c0=None):
-        return initial_state(self.constraints, self.backup, c0)
 
     def _bdt(self, dt):
         return dt if self.backup_dt is None else self.backup_dt
@@ -254,10 +246,6 @@ class ImplicitSimplex(_Implicit):
         self._labels = self._names + (("backup_set",) if self.backup_set is not None else ())
         self._object_setup()
 
-    @property
-    def row_labels(self) -> tuple[str, ...]:
-        return self._labels
-
     def _start(self, x, u_try, dt, p):
         return self.model.step(x, u_try, dt, p)
 
@@ -354,10 +342,6 @@ class ImplicitASIF(_Implicit):
         self._layout = SlackLayout(sel, np.asarray(slack_weights, dtype=np.float64))
         self._labels = tuple(labels)
         self._object_setup()
-
-    @property
-    def row_labels(self) -> tuple[str, ...]:
-        return self._labels
 
     def _start(self, x, u_try, dt, p):
         return x

@@ -20,7 +20,6 @@ from rta_service.filters.base import (
     RTAFilter,
     decide,
     default_fail_safe,
-    initial_state,
     prepare_inputs,
 )
 
@@ -86,7 +85,7 @@ class ExplicitSimplex(RTAFilter):
         self.constraints = tuple(constraints)
         if not self.constraints:
             raise ValueError("ExplicitSimplex needs at least one constraint")
-        self._names = unique_names(self.constraints, "constraint")
+        self._names = self._labels = unique_names(self.constraints, "constraint")
         self.backup = backup
         self.latch_steps = int(latch_steps)
         self.propagator = system if propagator is None else propagator
@@ -99,17 +98,6 @@ class ExplicitSimplex(RTAFilter):
         self.state_converter = state_converter
         self.rta_state = rta_state
         self._object_setup()
-
-    @property
-    def constraint_names(self) -> tuple[str, ...]:
-        return self._names
-
-    @property
-    def row_labels(self) -> tuple[str, ...]:
-        return self._names
-
-    def init(self, c0=None):
-        return initial_state(self.constraints, self.backup, c0)
 
     def step(self, state, x, u_des, dt, p=None):
         p = self.params if p is None else p
