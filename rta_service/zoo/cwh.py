@@ -184,8 +184,8 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
         b_cbf = -(V1 * pos @ v / r - v @ a0 / s + speed_alpha(h))
         # sampled data: ‖v + dt·a(0)‖² ≤ C², C = v0 + v1(r + dt·ṙ) − ½dt²·v1·a_b − rho − margin
         C = jnp.maximum(V0 + V1 * (r + dt * pos @ v / r) - 0.5 * dt**2 * V1 * a_b - rho - margin, 0.0)
-        # ‖v‖² + 2dt·v·a0 + (2dt/m)·v·u + dt²·a_b² ≤ C²  ⇔  a·u ≥ b_dt (same a, scaled by s/(2dt))
-        b_dt = (v @ v + 2 * dt * v @ a0 + dt**2 * a_b**2 - C**2) * s / (2 * dt)
+        # ‖v‖² + 2dt·v·a0 + (2dt/m)·v·u + dt²·a_b² ≤ C²  ⇔  a·u ≥ b_dt (same a, divided by 2dt·s)
+        b_dt = (v @ v + 2 * dt * v @ a0 + dt**2 * a_b**2 - C**2) / (2 * dt * s)
         return a, jnp.maximum(b_cbf, b_dt)
 
     cs.append(rta.Constraint("dynamic_speed", speed_h, alpha=speed_alpha, phi=speed, row=speed_row))
