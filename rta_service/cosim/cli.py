@@ -95,7 +95,7 @@ def run(args, *, scenario_name: str, demo: bool = False) -> int:
     from rta_service.zoo import get_scenario
 
     from .plant import FMUScenarioPlant
-    from .runner import run_local, run_service, write_outputs
+    from .runner import Monitor, run_local, run_service, write_outputs
     from .service import ServiceError, connect_or_start
 
     wall0 = time.perf_counter()
@@ -120,8 +120,9 @@ def run(args, *, scenario_name: str, demo: bool = False) -> int:
         else:
             plant = FMUScenarioPlant(sc, fmu, parameters=params)
             t0 = time.perf_counter()
+            monitor = Monitor(sc, kind)
             client, sp = connect_or_start(sc.name, args.connect, name=args.service_name, filter_kind=kind,
-                                          listen=_listen(args))
+                                          listen=_listen(args), meanwhile=lambda: monitor.warm(steps + 1))
             startup_s = time.perf_counter() - t0
             if not args.no_progress:
                 how = f"started (pid {sp.proc.pid}) on {sp.listen}" if sp else f"reached at {', '.join(args.connect)}"
@@ -132,7 +133,7 @@ def run(args, *, scenario_name: str, demo: bool = False) -> int:
                     bar.update(n)
 
                 res = run_service(sc, client, plant, kind=kind, steps=steps, progress=progress,
-                                  service_alive=(lambda: sp.running) if sp else None)
+                                  service_alive=(lambda: sp.running) if sp else None, monitor=monitor)
             extra = {"service": {"started": sp is not None, "endpoint": sp.listen if sp else list(args.connect),
                                  "startup_s": startup_s, "name": args.service_name}}
         extra["fmu"] = str(fmu)

@@ -60,17 +60,35 @@ class RecordingPropagator:
         return getattr(self.inner, name)
 
 
+class Monitor:
+    """``(h, phi)`` of shape (T, N, nc) at every recorded state, one jitted call (for any filter kind's constraints)."""
+
+    def __init__(self, scenario, kind: str = "explicit_asif", filt=None):
+        import jax
+
+        from rta_service.sim.runner import _values_fn
+
+        self.scenario = scenario
+        self.filter = scenario.make_filter(scenario.agents[0], kind) if filt is None else filt
+        self.names = tuple(self.filter.constraint_names)
+        N = len(scenario.agents)
+        self._fn = jax.jit(jax.vmap(jax.vmap(_values_fn(self.filter), in_axes=(None, 0), axis_size=N), in_axes=(0, None)))
+        self._P = scenario.stacked_params()
+
+    def warm(self, T: int) -> "Monitor":
+        """Compile for ``T`` states ahead of time."""
+        self(np.tile(np.asarray(self.scenario.initial_state(), np.float64), (int(T), 1)))
+        return self
+
+    def __call__(self, xs):
+        import jax.numpy as jnp
+
+        h, phi = self._fn(jnp.asarray(xs), self._P)
+        return np.asarray(h), np.asarray(phi)
+
+
 def _values_over_time(filt, scenario, xs):
-    """``(h, phi)`` of shape (T, N, nc) at every state, one jitted call."""
-    import jax
-    import jax.numpy as jnp
-
-    from rta_service.sim.runner import _values_fn
-
-    N = len(scenario.agents)
-    fn = jax.jit(jax.vmap(jax.vmap(_values_fn(filt), in_axes=(None, 0), axis_size=N), in_axes=(0, None)))
-    h, phi = fn(jnp.asarray(xs), scenario.stacked_params())
-    return np.asarray(h), np.asarray(phi)
+    return Monitor(scenario, filt=filt)(xs)
 
 
 def _position_velocity_split(scenario):
@@ -219,7 +237,8 @@ def run_local(scenario, kind: str = "implicit_asif", *, fmu=None, plant_mass: fl
 # ---------------------------------------------------------------- service
 def run_service(scenario, client, plant, *, kind: str = "explicit_asif", steps: int | None = None,
                 progress: Callable[[int, dict], None] | None = None, progress_every: int = 20,
-                max_consecutive_errors: int = 10, service_alive: Callable[[], bool] | None = None):
+                max_consecutive_errors: int = 10, service_alive: Callable[[], bool] | None = None,
+                monitor: "Monitor | None" = None):
     """The closed loop with every decision a request to the service (one per agent per step).
 
     ``plant`` has ``reset()``/``step(u_all, dt)`` (e.g. :class:`FMUScenarioPlant`).
@@ -227,7 +246,8 @@ def run_service(scenario, client, plant, *, kind: str = "explicit_asif", steps: 
     command for that agent and is counted (``request_errors``); after
     ``max_consecutive_errors`` failures in a row the run stops with
     :class:`RuntimeError`. ``progress(n_steps, info)`` is called every
-    ``progress_every`` steps with live figures.
+    ``progress_every`` steps with live figures. ``monitor``: a (warmed)
+    :class:`Monitor` for the constraint values of the recorded states.
     """
     from rta_service.client import RTAError
 
@@ -235,8 +255,10 @@ def run_service(scenario, client, plant, *, kind: str = "explicit_asif", steps: 
     dt = float(scenario.dt)
     agents = list(scenario.agents)
     N, m = len(agents), scenario.control_dim
-    local = scenario.make_filter(agents[0], kind)  # only for the constraint values (h, φ) of the recorded states
-    names = tuple(local.constraint_names)
+    monitor = Monitor(scenario, kind) if monitor is None else monitor  # h, φ of the recorded states
+    names = monitor.names
+    for a in agents:  # a new run: fresh filter state and seq/t bookkeeping on the service (our agents only)
+        client.reset(a)
     x = plant.reset()
     xs = np.empty((steps + 1, x.size))
     us, ud = np.empty((steps, N, m)), np.empty((steps, N, m))
@@ -283,7 +305,7 @@ def run_service(scenario, client, plant, *, kind: str = "explicit_asif", steps: 
             progress(done, {"p50_us": float(np.nanmedian(w)), "errors": sum(errors.values())})
     xs[steps] = x
     run_s = time.perf_counter() - t_run
-    h, phi = _values_over_time(local, scenario, xs)
+    h, phi = monitor(xs)
     extra = {
         "plant": "fmu",
         "decisions": "service",

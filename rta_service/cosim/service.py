@@ -42,6 +42,15 @@ def port_in_use(port: int, host: str = "127.0.0.1") -> bool:
         return s.connect_ex((host, int(port))) == 0
 
 
+def jax_cache_dir() -> str | None:
+    """The persistent JAX compilation cache used for started services (``RTA_SERVICE_JAX_CACHE``; ``off`` disables)."""
+    env = os.environ.get("RTA_SERVICE_JAX_CACHE")
+    if env is not None:
+        return None if env.strip().lower() in ("", "0", "off", "none") else env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "rta-service", "jax")
+
+
 class ServiceError(RuntimeError):
     """The service subprocess could not be started (or died)."""
 
@@ -75,23 +84,40 @@ class ServiceProcess:
         self._cv = threading.Condition()
         self._err = tempfile.TemporaryFile(mode="w+")
         self._reader: threading.Thread | None = None
+        self._t0 = time.perf_counter()
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> "ServiceProcess":
+        """Launch and wait for ``READY`` (stops the process if it never gets there)."""
+        if self.proc is None:
+            self.launch()
+        return self.wait_ready()
+
+    def launch(self) -> "ServiceProcess":
+        """Start the process without waiting (do other work, then :meth:`wait_ready`)."""
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env.setdefault("JAX_PLATFORMS", "cpu")
-        t0 = time.perf_counter()
+        cache = jax_cache_dir()
+        if cache is not None:  # the agents' filters compile the same programs: later ones (and later runs) hit the cache
+            env.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
+            env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+        self._t0 = time.perf_counter()
         self.proc = subprocess.Popen([sys.executable, "-m", "rta_service.cli", *self.args], stdout=subprocess.PIPE,
                                      stderr=self._err, stdin=subprocess.DEVNULL, text=True, env=env)
         _LIVE.add(self)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
+        return self
+
+    def wait_ready(self) -> "ServiceProcess":
+        if self.ready_line is not None:
+            return self
         try:
             self.ready_line = self.wait_line("READY", self.ready_timeout)
         except BaseException:
             self.stop()
             raise
-        self.startup_s = time.perf_counter() - t0
+        self.startup_s = time.perf_counter() - self._t0
         return self
 
     def _read(self):
@@ -170,12 +196,14 @@ def _stop_all() -> None:  # a last line of defence: never leave a service behind
 
 
 def connect_or_start(scenario: str, connect: list[str] | None, *, name: str = "rta", filter_kind: str | None = None,
-                     listen: str | None = None, probe_timeout: float = 3.0, client_timeout: float = 5.0):
+                     listen: str | None = None, probe_timeout: float = 3.0, client_timeout: float = 5.0,
+                     meanwhile=None):
     """``(client, service_process_or_None)``.
 
     With ``connect`` endpoints, a service already answering there is used (its
     scenario must match); otherwise a service is started on ``listen`` (default:
-    a free loopback port) and the client connects to it.
+    a free loopback port) and the client connects to it. ``meanwhile()`` runs
+    while a started service is still starting up.
     """
     from rta_service.client import RTAClient, RTAUnavailable
 
@@ -192,8 +220,11 @@ def connect_or_start(scenario: str, connect: list[str] | None, *, name: str = "r
                 raise ServiceError(f"the service at {connect} serves scenario {st.get('scenario')!r}, not {scenario!r}")
             return client, None
     sp = ServiceProcess(scenario, listen=listen, name=name, filter_kind=filter_kind)
-    sp.start()
+    sp.launch()
     try:
+        if meanwhile is not None:  # overlaps the service's start-up (its imports and compiles)
+            meanwhile()
+        sp.wait_ready()
         client = RTAClient(connect=[sp.listen], service=name, timeout=client_timeout)
         try:
             client.wait_ready(30.0)
