@@ -3,8 +3,9 @@
     python bench/fmu_propagator.py [--reps N] [--out FILE]
 
 Measurements are functions ``name(ctx) -> dict`` registered in ``MEASUREMENTS``;
-add one (e.g. the implicit ASIF with the FMU propagator) by writing a function
-and appending it. ``ctx`` holds the built FMU path, the propagator, the backup,
+add one by writing a function and appending it. ``implicit_asif_per_call``
+times docking-3d's implicit ASIF (100-step backup trajectory) per call with the
+JAX propagator and with FMU trajectories (``propagator=FMUPropagator``). ``ctx`` holds the built FMU path, the propagator, the backup,
 the exact discretisation (Ad, Bd), K and the repetition count.
 """
 
@@ -121,7 +122,63 @@ def backup_call(ctx) -> dict:
     return {"jax_backup_call_us": _pct(ts, 1e6)}
 
 
-MEASUREMENTS = [fmu_step, fmu_rollout, numpy_rollout, backup_call]
+def _docking_filters(ctx):
+    """Implicit ASIF on the docking-3d agent, backup window H: the JAX propagator vs FMU trajectories (one argument)."""
+    from rta_service.fmu import CWH_INPUTS, CWH_STATE, FMUPropagator
+    from rta_service.zoo import get_scenario
+
+    if "docking" not in ctx:
+        sc = get_scenario("docking-3d")
+        prop = FMUPropagator(ctx["path"], state=CWH_STATE, inputs=CWH_INPUTS, parameters={"m": M, "n": N})
+        ctx["docking"] = (sc, prop)
+        ctx.setdefault("close", []).append(prop.close)
+    return ctx["docking"]
+
+
+def _time_filter(f, reps, states):
+    u_des = np.array([-1.0, -1.0, -1.0])
+    for x in states[:20]:
+        f.filter(x, u_des, DT)
+    ts = np.empty(reps)
+    src = set()
+    for i in range(reps):
+        x = states[i % len(states)]
+        t0 = time.perf_counter()
+        r = f.filter(x, u_des, DT)
+        ts[i] = time.perf_counter() - t0
+        src.add(r.trajectory)
+    return ts, sorted(src)
+
+
+def implicit_asif_per_call(ctx) -> dict:
+    """Per filter call (object form, host in/out) of docking-3d's implicit ASIF, 100-step backup trajectory.
+
+    Same states, same filter options; only ``propagator=`` differs. States are
+    taken along a docking approach so the QP is active on most calls.
+    """
+    sc, prop = _docking_filters(ctx)
+    rng = np.random.default_rng(0)
+    states = [np.concatenate([rng.uniform(100, 800, 3) * rng.choice([-1, 1], 3), rng.uniform(-1.0, 1.0, 3)])
+              for _ in range(50)]
+    reps = ctx["reps"]
+    out = {"implicit_asif_backup_window": H, "implicit_asif_scenario": "docking-3d"}
+    f_jax = sc.make_filter("deputy", "implicit_asif", backup_window=H)
+    f_fmu = sc.make_filter("deputy", "implicit_asif", backup_window=H, propagator=prop)
+    # interleave the two so load changes on the machine hit both alike
+    tj, tf = [], []
+    srcj, srcf = set(), set()
+    for _ in range(5):
+        a, sa = _time_filter(f_jax, max(1, reps // 5), states)
+        b, sb = _time_filter(f_fmu, max(1, reps // 5), states)
+        tj.append(a), tf.append(b), srcj.update(sa), srcf.update(sb)
+    out["implicit_asif_jax_ms"] = {**_pct(np.concatenate(tj), 1e3), "trajectory": sorted(srcj)}
+    out["implicit_asif_fmu_ms"] = {**_pct(np.concatenate(tf), 1e3), "trajectory": sorted(srcf)}
+    out["implicit_asif_fmu_target_p50_ms"] = 2.0
+    out["implicit_asif_fmu_meets_target"] = out["implicit_asif_fmu_ms"]["p50"] <= 2.0
+    return out
+
+
+MEASUREMENTS = [fmu_step, fmu_rollout, numpy_rollout, backup_call, implicit_asif_per_call]
 
 
 def main(argv=None) -> int:
@@ -136,6 +193,8 @@ def main(argv=None) -> int:
             result.update(fn(ctx))
     finally:
         ctx["prop"].close()
+        for close in ctx.get("close", []):
+            close()
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

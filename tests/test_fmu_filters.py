@@ -159,3 +159,18 @@ def test_intermittent_failures_in_a_closed_loop_stay_safe(docking, fmu_path):
     assert s["violations"] == 0 and min(s["min_phi"].values()) >= 0
     assert s["trajectory"] == {"external": 490, "model_fallback": 10}
     assert faults[-1].fired == 10
+
+
+def test_rollout_clips_the_backup_to_the_bounds(fmu_path):
+    import jax.numpy as jnp
+
+    from rta_service.backup import BackupController
+
+    loud = BackupController.stateless(lambda x, p: jnp.array([5.0, -5.0, 0.5]), name="too-loud")
+    x0 = np.array([100.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    with cwh_propagator(fmu_path.parent, u_min=-1.0, u_max=1.0) as clipped, cwh_propagator(fmu_path.parent) as raw:
+        a = clipped.rollout(x0, loud, (), 5, 1.0)
+        b = raw.rollout(x0, loud, (), 5, 1.0)
+    np.testing.assert_array_equal(a.us, np.tile([1.0, -1.0, 0.5], (5, 1)))
+    np.testing.assert_array_equal(b.us, np.tile([5.0, -5.0, 0.5], (5, 1)))
+    assert np.abs(a.xs[-1, 3:]).max() < np.abs(b.xs[-1, 3:]).max()

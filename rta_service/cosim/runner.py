@@ -167,7 +167,11 @@ def run_local(scenario, kind: str = "implicit_asif", *, fmu=None, plant_mass: fl
                 rec = RecordingPropagator(inner)
                 recs.append(rec)
                 opts["propagator"] = rec
-            filters.append(scenario.make_filter(a, kind, **opts))
+            f = scenario.make_filter(a, kind, **opts)
+            if implicit:  # the FMU rollout clips the backup's commands to the bounds the model clips them to
+                prop.u_min = np.asarray(f.system.control_lower, np.float64)
+                prop.u_max = np.asarray(f.system.control_upper, np.float64)
+            filters.append(f)
         names = tuple(filters[0].constraint_names)
         x = plant.reset()
         t0 = time.perf_counter()

@@ -214,6 +214,9 @@ class FMUPropagator:
             ``p[key]`` is written to ``fmu_name`` for that call only.
         x0: the plant's initial state (default: the FMU's start values).
         start_time: the FMU's start time.
+        u_min, u_max: bounds the backup's commands are clipped to during a
+            rollout (as the JAX model and the sensitivities clip them;
+            ``None``: the backup's output is used as is).
     """
 
     is_jax = False
@@ -233,6 +236,8 @@ class FMUPropagator:
         param_map: Mapping[str, str] | None = None,
         x0: Sequence[float] | None = None,
         start_time: float = 0.0,
+        u_min=None,
+        u_max=None,
     ):
         if mode not in ("auto", "rewind", "reinit"):
             raise ValueError(f"mode must be 'auto', 'rewind' or 'reinit', not {mode!r}")
@@ -247,6 +252,8 @@ class FMUPropagator:
         self.step_size = step_size
         self.instance_name = instance_name
         self.start_time = float(start_time)
+        self.u_min = None if u_min is None else np.asarray(u_min, dtype=np.float64)
+        self.u_max = None if u_max is None else np.asarray(u_max, dtype=np.float64)
         self.last_error: str | None = None
         self.last_ok = True
         self._log: deque = deque(maxlen=20)
@@ -672,9 +679,14 @@ class FMUPropagator:
         bk = jitted_backup(backup)
         pd = _to_device_tree(p)
 
+        lo, hi = self.u_min, self.u_max
+
         def control(k, x, c):
             u, c2 = bk(x, c, pd)
-            return np.asarray(u), c2
+            u = np.asarray(u)
+            if lo is not None or hi is not None:
+                u = np.clip(u, lo, hi)
+            return u, c2
 
         xs, cs, us, ok = self._run(x0, H, dt, p, control, c0)
         return Trajectory(xs=xs, cs=_stack_trees(cs), us=us, ok=bool(ok))
