@@ -7,6 +7,8 @@ Everything here is user-level code over the public ``rta`` API: a system
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -263,7 +265,21 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
         z = own(x, p)
         return jnp.clip(MASS * (-A21 @ z[:3] - A22 @ z[3:6] - 0.1 * z[3:6]), -U_MAX, U_MAX)
 
-    backup = rta.BackupController.stateless(brake, name="brake")
+    # Joint infeasibility comes from deputy pairs (e.g. a deputy squeezed between two others):
+    # the fallback keeps every chief/sun/speed/velocity row hard and makes only the deputy rows
+    # soft (heavily weighted slack, so they are kept as far as the others allow), with the brake
+    # as its desired action; the brake is the last resort if even that QP fails.
+    relaxed = rta.ExplicitASIF(
+        system, [dataclasses.replace(c, slack_weight=1e6) if c.name.startswith("deputy_collision") else c
+                 for c in constraints],
+        params=params[0], backup=rta.BackupController.stateless(brake, name="brake"),
+    )
+
+    def fallback(x, p):
+        u, _, _ = relaxed.step(relaxed.init(), x, brake(x, p), 1.0, p)
+        return u
+
+    backup = rta.BackupController.stateless(fallback, name="relaxed_qp")
 
     def factory(kind, p, **opts):
         if kind != "explicit_asif":
