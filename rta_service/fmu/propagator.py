@@ -113,6 +113,39 @@ def jitted_backup(backup) -> Callable:
     return fn
 
 
+_STEPPER_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
+_STEPPER_CACHE_STRONG: dict[int, tuple[Any, dict]] = {}
+
+
+def _rollout_stepper(backup, stateless: bool, clip: bool) -> Callable:
+    """The jitted per-step backup call of a rollout: ``(x, c, p, lo, hi) -> u`` (stateless) or ``(u, c')``.
+
+    Clipping to ``[lo, hi]`` happens inside the jitted call, and a stateless
+    backup returns ``u`` alone: both save host work on every rollout step.
+    """
+    try:
+        per = _STEPPER_CACHE.setdefault(backup, {})
+    except TypeError:  # not weak-referenceable
+        hit = _STEPPER_CACHE_STRONG.get(id(backup))
+        if hit is None or hit[0] is not backup:
+            hit = _STEPPER_CACHE_STRONG[id(backup)] = (backup, {})
+        per = hit[1]
+    key = (bool(stateless), bool(clip))
+    fn = per.get(key)
+    if fn is None:
+        import jax
+        import jax.numpy as jnp
+
+        def core(x, c, p, lo, hi):
+            u, c2 = backup(x, c, p)
+            if clip:
+                u = jnp.minimum(jnp.maximum(u, lo), hi)
+            return u if stateless else (u, c2)
+
+        fn = per[key] = jax.jit(core)
+    return fn
+
+
 def _to_device_tree(p):
     """Convert the leaves of ``p`` once per call (not once per step)."""
     if p is None:
@@ -669,24 +702,35 @@ class FMUPropagator:
     def rollout(self, x0, backup, c0, horizon_steps: int, dt, p=None) -> Trajectory:
         """Closed-loop rollout of the JAX ``backup`` on the FMU (see the module docstring).
 
-        ``backup(x, c, p) -> (u, c')`` is jitted once per backup object and
-        called per step on the host. Returns numpy ``xs (H+1, n)``, ``cs``
+        ``backup(x, c, p) -> (u, c')`` is jitted once per backup object (and
+        per stateless/clipped variant) and called per step on the host. Returns numpy ``xs (H+1, n)``, ``cs``
         (stacked pytree), ``us (H, m)`` and ``ok`` (a Python bool).
         """
         H = int(horizon_steps)
         if c0 is None and hasattr(backup, "initial_state"):
             c0 = backup.initial_state()
-        bk = jitted_backup(backup)
+        import jax
+
         pd = _to_device_tree(p)
+        stateless = not jax.tree_util.tree_leaves(c0)
+        clip = self.u_min is not None or self.u_max is not None
+        lo = hi = None
+        if clip:
+            lo = np.broadcast_to(-np.inf if self.u_min is None else self.u_min, (self.m,)).astype(np.float64)
+            hi = np.broadcast_to(np.inf if self.u_max is None else self.u_max, (self.m,)).astype(np.float64)
+            lo, hi = _to_device_tree(lo), _to_device_tree(hi)
+        bk = _rollout_stepper(backup, stateless, clip)
 
-        lo, hi = self.u_min, self.u_max
+        if stateless:
 
-        def control(k, x, c):
-            u, c2 = bk(x, c, pd)
-            u = np.asarray(u)
-            if lo is not None or hi is not None:
-                u = np.clip(u, lo, hi)
-            return u, c2
+            def control(k, x, c):
+                return np.asarray(bk(x, c, pd, lo, hi)), c
+
+        else:
+
+            def control(k, x, c):
+                u, c2 = bk(x, c, pd, lo, hi)
+                return np.asarray(u), c2
 
         xs, cs, us, ok = self._run(x0, H, dt, p, control, c0)
         return Trajectory(xs=xs, cs=_stack_trees(cs), us=us, ok=bool(ok))
