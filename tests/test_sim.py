@@ -82,3 +82,9 @@ def test_cli_simulate_loop_and_verify(tmp_path):
     rep = json.loads((tmp_path / "v" / "verify.json").read_text())
     assert rep["violations"] == 0 and rep["samples"] == 20
     assert (tmp_path / "v" / "figures" / "min_phi_histogram.png").exists()
+
+
+def test_cli_verify_inspection_zero_violations(tmp_path):
+    rc = main(["verify", "inspection", "--samples", "32", "--batch", "32", "--out", str(tmp_path / "v")])
+    rep = json.loads((tmp_path / "v" / "verify.json").read_text())
+    assert rc == 0 and rep["violations"] == 0 and rep["steps"] == 2000, rep["worst_margin"]

@@ -85,3 +85,28 @@ def test_all_kinds_build(name):
         assert isinstance(f, rta.RTAFilter)
         r = f.filter(x, sc.primary(sc.agents[0], x, 0.0), sc.dt)
         assert r.status == "ok"
+
+
+def test_deputy_rows_share_responsibility():
+    """Deputy i's and deputy j's rows for the same pair sum to ḣ + α(h) ≥ 0 (h symmetric)."""
+    import jax
+    import jax.numpy as jnp
+
+    sc = get_scenario("inspection", deputies=2)
+    rng = np.random.default_rng(1)
+    x = sc.initial_state()
+    x[:3], x[6:9] = [100.0, 0, 0], [130.0, 5.0, -3.0]
+    x[3:6], x[9:12] = rng.uniform(-0.3, 0.3, 3), rng.uniform(-0.3, 0.3, 3)
+    fi, fj = sc.make_filter("deputy1"), sc.make_filter("deputy2")
+    ci = [c for c in fi.constraints if c.name == "deputy_collision_1"][0]
+    cj = [c for c in fj.constraints if c.name == "deputy_collision_1"][0]
+    pi, pj = sc.agent_params
+    ai, bi = ci.barrier_row(fi.system, jnp.asarray(x), pi)
+    aj, bj = cj.barrier_row(fj.system, jnp.asarray(x), pj)
+    h = float(ci.value(jnp.asarray(x), pi))
+    assert h == pytest.approx(float(cj.value(jnp.asarray(x), pj)), rel=1e-12)
+    ui, uj = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3)
+    u = np.concatenate([ui, uj])
+    hdot = float(jax.grad(lambda z: ci.value(z, pi))(jnp.asarray(x)) @ (sc.A @ x + sc.B @ u + sc.c))
+    lhs = float(ai @ ui - bi + aj @ uj - bj)
+    assert lhs == pytest.approx(hdot + 0.01 * h + 0.001 * h**3, rel=1e-9, abs=1e-12)

@@ -34,7 +34,7 @@ def _common(p):
     p.add_argument("--steps", type=int, default=None, help="number of steps (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--margin", type=float, default=None,
-                   help="inspection: sampling margin of the explicit h (default 1e-3; see docs/zoo.md)")
+                   help="inspection: extra constant tightening of the explicit h (default 0: the reference h; sampled-data safety comes from the rows, see docs/zoo.md)")
 
 
 def add_commands(sub) -> None:
