@@ -165,3 +165,13 @@ def test_broken_fmu_is_a_clear_error(tmp_path):
     r = cli("demo", "--fmu", str(tmp_path / "missing.fmu"), "--steps", "5", "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "FMUNotFoundError" in r.stderr
     assert "started (pid" not in r.stderr  # the FMU is checked before any service is started
+
+
+def test_violations_give_exit_status_1(tmp_path, fmu, capsys):
+    # a plant 3.3x heavier than the filter's model cannot brake as the filter expects
+    out = tmp_path / "too-heavy"
+    rc = main(["cosim", "--local", "--fmu", str(fmu), "--mass", "40", "--steps", "1500", "--out", str(out), "--no-progress"])
+    assert rc == 1
+    s = json.loads((out / "summary.json").read_text())
+    assert s["violations"] > 0 and s["min_phi"]["speed_limit"] < 0
+    assert "violations" in capsys.readouterr().out
