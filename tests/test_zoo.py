@@ -101,12 +101,16 @@ def test_deputy_rows_share_responsibility():
     ci = [c for c in fi.constraints if c.name == "deputy_collision_1"][0]
     cj = [c for c in fj.constraints if c.name == "deputy_collision_1"][0]
     pi, pj = sc.agent_params
-    ai, bi = ci.barrier_row(fi.system, jnp.asarray(x), pi)
-    aj, bj = cj.barrier_row(fj.system, jnp.asarray(x), pj)
-    h = float(ci.value(jnp.asarray(x), pi))
-    assert h == pytest.approx(float(cj.value(jnp.asarray(x), pj)), rel=1e-12)
+    from rta_service.zoo.cwh import deputy_first
+
+    # each filter sees the full state reordered with its own deputy first
+    zi, zj = deputy_first(jnp.asarray(x), pi), deputy_first(jnp.asarray(x), pj)
+    ai, bi = ci.barrier_row(fi.system, zi, pi)
+    aj, bj = cj.barrier_row(fj.system, zj, pj)
+    h = float(ci.value(zi, pi))
+    assert h == pytest.approx(float(cj.value(zj, pj)), rel=1e-12)
     ui, uj = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3)
     u = np.concatenate([ui, uj])
-    hdot = float(jax.grad(lambda z: ci.value(z, pi))(jnp.asarray(x)) @ (sc.A @ x + sc.B @ u + sc.c))
+    hdot = float(jax.grad(lambda z: ci.value(deputy_first(z, pi), pi))(jnp.asarray(x)) @ (sc.A @ x + sc.B @ u + sc.c))
     lhs = float(ai @ ui - bi + aj @ uj - bj)
     assert lhs == pytest.approx(hdot + 0.01 * h + 0.001 * h**3, rel=1e-9, abs=1e-12)

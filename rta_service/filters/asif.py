@@ -116,14 +116,15 @@ class ExplicitASIF(RTAFilter):
         phi = jnp.stack(phis) if phis else jnp.zeros(0)
         return A, b, h, phi
 
-    def step(self, state, x, u_des, dt, p=None):
+    def step(self, state, x, u_des, dt, p=None, *, defer_fallback=False):
         p = self.params if p is None else p
         x = self._to_rta(x, p)
         x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
         A, b, h, phi = self.barrier_rows(state, x_in, p)
         qp = solve_safety_qp(self.system, u_in, A, b, self._layout, self.backend, self.qp_options)
         status = jnp.where(finite, qp.status, S.INVALID_INPUT)
-        d = decide(self.system, jnp.asarray(u_des, jnp.float64), qp.u, status, MODE_QP, self.backup, self.fail_safe, jnp.asarray(x, jnp.float64), state.c, p)
+        d = decide(self.system, jnp.asarray(u_des, jnp.float64), qp.u, status, MODE_QP, self.backup, self.fail_safe, jnp.asarray(x, jnp.float64), state.c, p,
+                   defer=defer_fallback)
         k = len(self._labels)
         info = FilterInfo(
             d.intervening, qp.active & (status == S.OK), h, phi, d.status, d.fallback, d.mode,

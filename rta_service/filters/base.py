@@ -179,21 +179,38 @@ class Decision(NamedTuple):
     intervening: jax.Array
 
 
-def decide(system, u_des, u_candidate, status, mode_ok, fallback_fn, fail_safe, x, c, p) -> Decision:
+def decide(system, u_des, u_candidate, status, mode_ok, fallback_fn, fail_safe, x, c, p, defer=False) -> Decision:
     """Apply the fail-safe rule: use ``u_candidate`` only when ``status == OK``.
 
     Otherwise the backup action (or the fail-safe) replaces it; the desired
     command is never passed through unchecked. The action is clipped to the
-    bounds either way.
+    bounds either way. The backup is evaluated under ``lax.cond``, so an
+    unbatched call pays for it only when the decision failed. With
+    ``defer=True`` the fail-safe stands in and the caller applies the backup
+    itself (see :meth:`RTAFilter.fallback_action`): a batched caller can then
+    evaluate it only when some member needs it.
     """
     ok = status == S.OK
-    u_fb, c_fb, mode_fb = fail_safe_action(system, fallback_fn, fail_safe, x, c, p)
+    fs = system.clip(jnp.asarray(fail_safe, jnp.float64))
+    if fallback_fn is None or defer:
+        u_fb, c_fb, mode_fb = fs, c, jnp.int32(MODE_FAIL_SAFE)
+    else:
+        u_fb, c_fb, mode_fb = jax.lax.cond(
+            ok,
+            lambda: (fs, c, jnp.int32(MODE_FAIL_SAFE)),
+            lambda: fail_safe_action(system, fallback_fn, fail_safe, x, c, p),
+        )
     u = jnp.where(ok, system.clip(u_candidate), u_fb)
     c_next = jax.tree_util.tree_map(lambda fb, old: jnp.where(ok, old, fb), c_fb, c)
-    diff = jnp.where(jnp.isfinite(u_des), u - u_des, jnp.inf)
-    intervening = jnp.linalg.norm(diff) > INTERVENTION_EPS
+    intervening = is_intervening(u, u_des)
     mode = jnp.where(ok, jnp.where(intervening, mode_ok, MODE_PRIMARY), mode_fb).astype(jnp.int32)
     return Decision(u, c_next, status.astype(jnp.int32), ~ok, mode, intervening)
+
+
+def is_intervening(u, u_des):
+    """``‖u − u_des‖ > ε`` (a non-finite desired command always counts as intervened on)."""
+    diff = jnp.where(jnp.isfinite(u_des), u - u_des, jnp.inf)
+    return jnp.linalg.norm(diff) > INTERVENTION_EPS
 
 
 def default_fail_safe(system) -> np.ndarray:
@@ -224,6 +241,8 @@ class RTAFilter:
         return x if self.rta_state is None else jnp.asarray(self.rta_state(x, p), jnp.float64)
 
     # -- functional core (subclasses) ------------------------------------
+    supports_deferred_fallback = True  # ``step(..., defer_fallback=True)`` + ``fallback_action`` work
+
     # Subclasses set ``_names`` (constraint names) and ``_labels`` (reported QP rows),
     # and ``constraints`` / ``backup`` for the default ``init``.
     _names: tuple[str, ...] = ()
@@ -233,8 +252,28 @@ class RTAFilter:
         """A fresh filter state (constraints enabled as declared, the backup's initial state or ``c0``)."""
         return initial_state(self.constraints, getattr(self, "backup", None), c0)
 
-    def step(self, state, x, u_des, dt, p=None):  # pragma: no cover - interface
+    def step(self, state, x, u_des, dt, p=None, *, defer_fallback=False):  # pragma: no cover - interface
         raise NotImplementedError
+
+    def constraint_values(self, x, p=None):
+        """``(h, φ)`` of every constraint at ``x`` (the filter's input state; ``rta_state`` applied). Pure JAX."""
+        p = self.params if p is None else p
+        x = self._to_rta(x, p)
+        cons = self.constraints
+        if not cons:
+            return jnp.zeros(0), jnp.zeros(0)
+        return jnp.stack([c.value(x, p) for c in cons]), jnp.stack([c.monitor(x, p) for c in cons])
+
+    def fallback_action(self, state, x, p=None):
+        """``(u, state', mode)``: the backup action at ``x`` (or the fail-safe), as a failed decision gets.
+
+        For callers of ``step(..., defer_fallback=True)``, which returns the
+        fail-safe for failed decisions and leaves the backup to them.
+        """
+        p = self.params if p is None else p
+        x = self._to_rta(x, p)
+        u, c, mode = fail_safe_action(self.system, getattr(self, "backup", None), self.fail_safe, x, state.c, p)
+        return u, state._replace(c=c), mode
 
     @property
     def constraint_names(self) -> tuple[str, ...]:

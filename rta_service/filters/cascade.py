@@ -8,10 +8,13 @@ import jax.numpy as jnp
 
 import rta_service._x64  # noqa: F401
 from rta_service import status as S
-from rta_service.filters.base import INTERVENTION_EPS, MODE_PRIMARY, FilterInfo, RTAFilter
+from rta_service.filters.base import MODE_PRIMARY, FilterInfo, RTAFilter, is_intervening
 
 
 class Cascade(RTAFilter):
+    # members apply their own fallbacks, so a caller cannot take the fallback over
+    supports_deferred_fallback = False
+
     """A sequence of filters; the last one has the highest priority (it acts last).
 
     All filters must share the state and control dimensions. The cascade's
@@ -20,6 +23,9 @@ class Cascade(RTAFilter):
     with ``k`` the member's position, so equal names in two members stay
     distinguishable.
     """
+
+    # members apply their own fallbacks: a caller cannot take the fallback over
+    supports_deferred_fallback = False
 
     def __init__(self, filters: Sequence[RTAFilter], *, state_converter=None):
         self.filters = tuple(filters)
@@ -42,7 +48,8 @@ class Cascade(RTAFilter):
         c0 = (None,) * len(self.filters) if c0 is None else c0
         return tuple(f.init(c) for f, c in zip(self.filters, c0))
 
-    def step(self, state, x, u_des, dt, p=None):
+    def step(self, state, x, u_des, dt, p=None, *, defer_fallback=False):
+        """Members run in order (each applies its own fallback; ``defer_fallback`` is not propagated)."""
         p = self.params if p is None else p
         u = jnp.asarray(u_des, jnp.float64)
         states, infos = [], []
@@ -56,9 +63,8 @@ class Cascade(RTAFilter):
         modes = jnp.stack([i.mode for i in infos])
         acted = modes != MODE_PRIMARY
         mode = jnp.where(jnp.any(acted), modes[len(modes) - 1 - jnp.argmax(acted[::-1])], MODE_PRIMARY)
-        diff = jnp.where(jnp.isfinite(u_des), u - jnp.asarray(u_des, jnp.float64), jnp.inf)
         info = FilterInfo(
-            intervening=jnp.linalg.norm(diff) > INTERVENTION_EPS,
+            intervening=is_intervening(u, jnp.asarray(u_des, jnp.float64)),
             active=jnp.concatenate([i.active for i in infos]),
             h=jnp.concatenate([i.h for i in infos]),
             phi=jnp.concatenate([i.phi for i in infos]),
@@ -69,6 +75,11 @@ class Cascade(RTAFilter):
             source=jnp.max(jnp.stack([i.source for i in infos])).astype(jnp.int32),
         )
         return u, tuple(states), info
+
+    def constraint_values(self, x, p=None):
+        p = self.params if p is None else p
+        hs, phis = zip(*(f.constraint_values(x, pk) for f, pk in zip(self.filters, p)))
+        return jnp.concatenate(hs), jnp.concatenate(phis)
 
     def with_enabled(self, state, name: str, enabled: bool):
         if name not in self._names:

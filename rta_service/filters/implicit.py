@@ -195,12 +195,12 @@ class _Implicit(RTAFilter):
         raise NotImplementedError
 
     # -- functional and object forms ----------------------------------------
-    def step(self, state, x, u_des, dt, p=None):
+    def step(self, state, x, u_des, dt, p=None, *, defer_fallback=False):
         """Functional step. Pure and jittable with a JAX propagator; with an external one it runs the
         simulator on the host first (not jittable)."""
         p = self.params if p is None else p
         ext = self._host_trajectory(state, x, u_des, dt, p) if self._external else None
-        return self._core(state, x, u_des, dt, p, ext)
+        return self._core(state, x, u_des, dt, p, ext, defer_fallback)
 
     def _run(self, dt, x, u_des, p):
         if not self._external:
@@ -252,7 +252,7 @@ class ImplicitSimplex(_Implicit):
     def _host_start(self, x, u_try, dt, p):
         return self.propagator.step(x, u_try, dt, p)
 
-    def _core(self, state, x, u_des, dt, p, ext):
+    def _core(self, state, x, u_des, dt, p, ext, defer=False):
         x = self._to_rta(x, p)
         x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
         u_try = self.system.clip(u_in)
@@ -271,7 +271,7 @@ class ImplicitSimplex(_Implicit):
         status = jnp.where(finite, status, S.INVALID_INPUT)
         state = state._replace(c=c_next, latch=latch)
         xr = jnp.asarray(x, jnp.float64)
-        d = decide(self.system, jnp.asarray(u_des, jnp.float64), u, status, mode, self.backup, self.fail_safe, xr, state.c, p)
+        d = decide(self.system, jnp.asarray(u_des, jnp.float64), u, status, mode, self.backup, self.fail_safe, xr, state.c, p, defer=defer)
         h, phi = self._values(x_in, p)
         info = FilterInfo(d.intervening, violated, h, phi, d.status, d.fallback, d.mode, points, source)
         return d.u, state._replace(c=d.c), info
@@ -367,7 +367,7 @@ class ImplicitASIF(_Implicit):
         Bd = jax.jacfwd(lambda u: self.model.step(x, u, dt, p))(u_try)
         return (x_plus - x - Bd @ u_try) / dt, Bd / dt
 
-    def _core(self, state, x, u_des, dt, p, ext):
+    def _core(self, state, x, u_des, dt, p, ext, defer=False):
         x = self._to_rta(x, p)
         x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
         u_try = self.system.clip(u_in)
@@ -408,7 +408,7 @@ class ImplicitASIF(_Implicit):
         qp = solve_safety_qp(self.system, u_in, A, b, self._layout, self.backend, self.qp_options)
         status = jnp.where(finite, qp.status, S.INVALID_INPUT)
         xr = jnp.asarray(x, jnp.float64)
-        d = decide(self.system, jnp.asarray(u_des, jnp.float64), qp.u, status, MODE_QP, self.backup, self.fail_safe, xr, state.c, p)
+        d = decide(self.system, jnp.asarray(u_des, jnp.float64), qp.u, status, MODE_QP, self.backup, self.fail_safe, xr, state.c, p, defer=defer)
         h, phi = self._values(x_in, p)
         info = FilterInfo(
             d.intervening, qp.active & (status == S.OK), h, phi, d.status, d.fallback, d.mode,

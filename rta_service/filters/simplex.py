@@ -99,7 +99,7 @@ class ExplicitSimplex(RTAFilter):
         self.rta_state = rta_state
         self._object_setup()
 
-    def step(self, state, x, u_des, dt, p=None):
+    def step(self, state, x, u_des, dt, p=None, *, defer_fallback=False):
         p = self.params if p is None else p
         x = self._to_rta(x, p)
         x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
@@ -112,7 +112,8 @@ class ExplicitSimplex(RTAFilter):
         )
         status = jnp.where(finite, status, S.INVALID_INPUT)
         state = state._replace(c=c_next, latch=latch)
-        d = decide(self.system, jnp.asarray(u_des, jnp.float64), u, status, mode, self.backup, self.fail_safe, jnp.asarray(x, jnp.float64), state.c, p)
+        d = decide(self.system, jnp.asarray(u_des, jnp.float64), u, status, mode, self.backup, self.fail_safe, jnp.asarray(x, jnp.float64), state.c, p,
+                   defer=defer_fallback)
         info = FilterInfo(
             d.intervening, violated, h, phi, d.status, d.fallback, d.mode,
             jnp.full(len(self._names), -1, jnp.int32), jnp.int32(SOURCE_NONE),

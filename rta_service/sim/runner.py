@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import rta_service as rta  # noqa: F401  (float64)
+from rta_service.filters.base import is_intervening
 
 
 @dataclass
@@ -90,12 +91,7 @@ def _agent_filter(scenario, kind, opts):
 def _values_fn(filt):
     """``(h, phi)`` of the filter's constraints at ``x`` with parameters ``p``."""
 
-    def values(x, p):
-        h = jnp.stack([c.value(x, p) for c in filt.constraints])
-        phi = jnp.stack([c.monitor(x, p) for c in filt.constraints])
-        return h, phi
-
-    return values
+    return filt.constraint_values
 
 
 def _stack_states(filt, N):
@@ -107,14 +103,35 @@ def make_step(scenario, filt, dt):
     """One closed-loop step for all agents, ``(x, fstate, k) -> (x⁺, fstate⁺, record)``."""
     P = scenario.stacked_params()
 
-    def agent_step(s, x, u_des, p):
-        return filt.step(s, x, u_des, dt, p)
+    N = len(scenario.agents)
+    defer = getattr(filt, "supports_deferred_fallback", False)
 
-    vstep = jax.vmap(agent_step, in_axes=(0, None, 0, 0), axis_size=len(scenario.agents))
+    def agent_step(s, x, u_des, p):
+        return filt.step(s, x, u_des, dt, p, defer_fallback=defer) if defer else filt.step(s, x, u_des, dt, p)
+
+    vstep = jax.vmap(agent_step, in_axes=(0, None, 0, 0), axis_size=N)
+    vfallback = jax.vmap(filt.fallback_action, in_axes=(0, None, 0), axis_size=N)
+
+    def with_fallback(x, U, U_des, fstate, info):
+        """Replace failed agents' fail-safe by their backup action; the backup (which may be a
+        whole second QP) is evaluated only on steps where some agent needs it: under vmap a
+        per-agent ``cond`` would evaluate it every step."""
+        need = info.fallback
+
+        def apply(_):
+            Ub, fb_state, mode_b = vfallback(fstate, x, P)
+            pick = lambda new, old: jnp.where(need.reshape((N,) + (1,) * (new.ndim - 1)), new, old)  # noqa: E731
+            return pick(Ub, U), jax.tree_util.tree_map(pick, fb_state, fstate), jnp.where(need, mode_b, info.mode)
+
+        U, fstate, mode = jax.lax.cond(jnp.any(need), apply, lambda _: (U, fstate, info.mode), None)
+        intervening = jax.vmap(is_intervening)(U, U_des)
+        return U, fstate, info._replace(mode=mode, intervening=intervening)
 
     def step(x, fstate, k):
         U_des = scenario.primary_jax(x, k * dt)
         U, fstate, info = vstep(fstate, x, U_des, P)
+        if defer:
+            U, fstate, info = with_fallback(x, U, U_des, fstate, info)
         x_next = scenario.plant_step_jax(x, U, dt)
         return x_next, fstate, (x, U, U_des, info)
 

@@ -69,8 +69,13 @@ THETA_SUN0 = 1.36751792
 T_SWITCH = 1250.0  # the primary turns to the sun side of the chief [s]
 
 
-def own(x, p):
-    """The full state reordered so that this deputy's 6-vector comes first (``p['perm']``)."""
+def deputy_first(x, p):
+    """The RTA state of one deputy's filter: the full state reordered so that this deputy's
+    6-vector comes first, the others cyclically after it, θ_sun last (``p['perm']``).
+
+    Given to the filter as ``rta_state``, so the reordering happens once per decision; the
+    constraints and the model below are written for this order and index it statically.
+    """
     return x[p["perm"]]
 
 
@@ -89,6 +94,29 @@ def cone_distance(pos, theta):
     gap = sun_angle(pos, theta) - SUN_HALF_ANGLE
     r = snorm(pos, 1e-12)
     return jnp.where(gap < np.pi / 2, r * jnp.sin(gap), r)
+
+
+def cone_distance_and_rate(pos, vel, theta, theta_dot):
+    """``cone_distance`` and its time derivative along ``(vel, theta_dot)``, in closed form.
+
+    With ``s = p·e`` and ``w = ‖p × e‖`` (the angle β to the sun vector has
+    ``r·cos β = s``, ``r·sin β = w``): ``d = r·sin(β − θs) = w·cos θs − s·sin θs``
+    while ``β − θs < 90°``, else ``d = r``. Equal to ``jax.jvp(cone_distance, ...)``
+    (same smoothing), without differentiating through ``arctan2``: the barrier row
+    then needs first-order autodiff only, which matters in the hot path.
+    """
+    e = sun_vector(theta)
+    e_dot = theta_dot * jnp.array([jnp.sin(theta), -jnp.cos(theta), 0.0])
+    c = jnp.cross(pos, e)
+    w = snorm(c, 1e-12)
+    r = snorm(pos, 1e-12)
+    s, s_dot = pos @ e, vel @ e + pos @ e_dot
+    w_dot = c @ (jnp.cross(vel, e) + jnp.cross(pos, e_dot)) / w
+    cs, sn = np.cos(SUN_HALF_ANGLE), np.sin(SUN_HALF_ANGLE)
+    inside_quarter = s * cs + w * sn > 0  # cos(β − θs) > 0
+    d = jnp.where(inside_quarter, w * cs - s * sn, r)
+    d_dot = jnp.where(inside_quarter, w_dot * cs - s_dot * sn, pos @ vel / r)
+    return d, d_dot
 
 
 SAMPLING_MARGIN = 0.0  # optional extra tightening of the chief/sun/speed/velocity h (0: the reference h)
@@ -134,12 +162,12 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
     vel_alpha = rta.PolynomialAlpha(0.1, 0.01)
 
     def chief(x, p):
-        z = own(x, p)
+        z = x
         r = jnp.linalg.norm(z[:3])
         return sroot(2 * A_MAX * (r - R_COLLIDE - 20 * margin)) + z[:3] @ z[3:6] / r
 
     def chief_phi(x, p):
-        return jnp.linalg.norm(own(x, p)[:3]) - R_COLLIDE
+        return jnp.linalg.norm(x[:3]) - R_COLLIDE
 
     if hocbf:  # ψ0 = ‖p‖ − 10 with relative degree 2: the CBF chain is built by autodiff
         cs = [rta.Constraint("chief_collision", chief_phi, alpha=(0.01, 0.01), relative_degree=2)]
@@ -153,15 +181,15 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
 
     for k in range(1, N):  # the k-th next deputy (cyclically)
         def dep(x, p, k=k):
-            z = own(x, p)
+            z = x
             return pair_h(z[:6], z[6 * k : 6 * k + 6])
 
         def dep_phi(x, p, k=k):
-            z = own(x, p)
+            z = x
             return jnp.linalg.norm(z[:3] - z[6 * k : 6 * k + 3]) - R_COLLIDE
 
         def dep_row(x, p, k=k):
-            z = own(x, p)
+            z = x
             zi, zj = z[:6], z[6 * k : 6 * k + 6]
             val, gi = jax.value_and_grad(pair_h)(zi, zj)  # own block's gradient only
             return gi[3:6] / MASS, -(gi @ (A1j @ zi) + 0.5 * dep_alpha(val))
@@ -169,14 +197,14 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
         cs.append(rta.Constraint(f"deputy_collision_{k}", dep, alpha=dep_alpha, phi=dep_phi, row=dep_row))
 
     def speed(x, p):
-        z = own(x, p)
+        z = x
         return V0 + V1 * jnp.linalg.norm(z[:3]) - snorm(z[3:6])
 
     def speed_h(x, p):
         return speed(x, p) - margin
 
     def speed_row(x, p):
-        z = own(x, p)
+        z = x
         pos, v = z[:3], z[3:6]
         r, s = jnp.linalg.norm(pos), snorm(v)
         a0, a_b, rho = _zoh_bounds(z, dt)
@@ -193,25 +221,25 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
     cs.append(rta.Constraint("dynamic_speed", speed_h, alpha=speed_alpha, phi=speed, row=speed_row))
 
     def sun(x, p):
-        z = own(x, p)
+        z = x
         # distance to the rotating cone and its rate (the cone turns with θ̇ = −n)
-        d, d_dot = jax.jvp(cone_distance, (z[:3], z[-1]), (z[3:6], jnp.asarray(-MEAN_MOTION)))
+        d, d_dot = cone_distance_and_rate(z[:3], z[3:6], z[-1], -MEAN_MOTION)
         return sroot(2 * A_MAX * (d - 200 * margin)) + d_dot
 
     def sun_phi(x, p):
-        z = own(x, p)
+        z = x
         return sun_angle(z[:3], z[-1]) - SUN_HALF_ANGLE
 
     cs.append(rta.Constraint("sun_avoidance", sun, alpha=(0.001, 0.0001), phi=sun_phi))
     for k, axis in enumerate("xyz"):
         def vel(x, p, k=k):
-            return V_MAX**2 - own(x, p)[3 + k] ** 2
+            return V_MAX**2 - x[3 + k] ** 2
 
         def vel_h(x, p, k=k):
             return vel(x, p) - margin
 
         def vel_row(x, p, k=k):
-            z = own(x, p)
+            z = x
             vk = z[3 + k]
             a0, _, rho = _zoh_bounds(z, dt)
             e = jnp.zeros(3).at[k].set(1.0)
@@ -247,13 +275,13 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
     for i in range(N):
         order = [(i + k) % N for k in range(N)]
         perm = np.concatenate([np.arange(6 * j, 6 * j + 6) for j in order] + [[6 * N]])
-        G = np.zeros((n_full, 3))
-        G[6 * i + 3 : 6 * i + 6] = B1[3:6]
-        params.append({"perm": perm.astype(np.int32), "G": G})
+        params.append({"perm": perm.astype(np.int32)})
 
-    Aj, cj = jnp.asarray(A), jnp.asarray(c)
+    # The model in the deputy-first order: the same for every deputy (identical CWH blocks,
+    # θ_sun last), with this deputy's thrust entering the first block.
+    Aj, cj, Gj = jnp.asarray(A), jnp.asarray(c), jnp.asarray(B[:, :3])
     system = rta.ControlAffineSystem(
-        f=lambda x, p: Aj @ x + cj, g=lambda x, p: p["G"], u_min=-U_MAX, u_max=U_MAX, params=params[0], n=n_full
+        f=lambda x, p: Aj @ x + cj, g=lambda x, p: Gj, u_min=-U_MAX, u_max=U_MAX, params=params[0], n=n_full
     )
     constraints = inspection_constraints(N, hocbf, margin, dt=1.0)
 
@@ -262,7 +290,7 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
     A21, A22 = jnp.asarray(A1[3:, :3]), jnp.asarray(A1[3:, 3:])
 
     def brake(x, p):
-        z = own(x, p)
+        z = x
         return jnp.clip(MASS * (-A21 @ z[:3] - A22 @ z[3:6] - 0.1 * z[3:6]), -U_MAX, U_MAX)
 
     # Joint infeasibility comes from deputy pairs (e.g. a deputy squeezed between two others):
@@ -285,7 +313,7 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
         if kind != "explicit_asif":
             raise ValueError(f"inspection supports explicit_asif, not {kind!r}")
         opts.setdefault("backup", backup)
-        return rta.ExplicitASIF(system, constraints, params=p, **opts)
+        return rta.ExplicitASIF(system, constraints, params=p, rta_state=deputy_first, **opts)
 
     K = lqr_gain(A1, B1, 0.05 * np.eye(6), 1000.0 * np.eye(3))
     r0 = np.linalg.norm(x0[: 6 * N].reshape(N, 6)[:, :3], axis=1)
