@@ -18,6 +18,7 @@ _COMMAND_MODULES = [
     "rta_service.sim.cli",
     "rta_service.service.cli",
     "rta_service.fmu.cli",
+    "rta_service.cosim.cli",
 ]
 
 

@@ -114,3 +114,14 @@ def test_deputy_rows_share_responsibility():
     hdot = float(jax.grad(lambda z: ci.value(deputy_first(z, pi), pi))(jnp.asarray(x)) @ (sc.A @ x + sc.B @ u + sc.c))
     lhs = float(ai @ ui - bi + aj @ uj - bj)
     assert lhs == pytest.approx(hdot + 0.01 * h + 0.001 * h**3, rel=1e-9, abs=1e-12)
+
+
+def test_agent_filters_share_compiled_code_but_not_state():
+    sc = get_scenario("inspection")
+    f1, f2 = sc.make_filter("deputy1"), sc.make_filter("deputy2")
+    x = sc.initial_state()
+    r1 = f1.filter(x, sc.primary("deputy1", x, 0.0), 1.0)
+    r2 = f2.filter(x, sc.primary("deputy2", x, 0.0), 1.0)
+    assert f1._compiled is f2._compiled and len(f1._compiled) == 1  # one compilation for both agents
+    assert r1.values["chief_collision"] != r2.values["chief_collision"]  # each sees its own deputy
+    assert f1.params is not f2.params and f1._flat is not f2._flat

@@ -15,6 +15,7 @@ does the rest.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
@@ -314,6 +315,21 @@ class RTAFilter:
         if not leaves:
             return jnp.zeros(0)
         return jnp.concatenate([jnp.ravel(jnp.asarray(leaf)).astype(jnp.float64) for leaf in leaves])
+
+    def with_params(self, params) -> "RTAFilter":
+        """The same filter with other default parameters and its own fresh state.
+
+        It shares this filter's compiled code: ``p`` is a traced argument, so
+        agents that differ only by parameters (e.g. which block of a shared
+        state is theirs) compile once. A filter with an external propagator
+        (a stateful simulator) cannot be shared: build one per agent.
+        """
+        if getattr(self, "_external", False):
+            raise ValueError("a filter with an external propagator holds a simulator; build one filter per agent")
+        other = copy.copy(self)  # shares _compiled: same construction, same executables
+        other.params = params
+        other._flat = np.asarray(self._flat_state(other.init()))
+        return other
 
     def reset(self, c0=None) -> None:
         """Forget latches and backup-controller state (a fresh ``init``)."""

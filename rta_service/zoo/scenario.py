@@ -66,13 +66,27 @@ class Scenario:
         # exact ZOH, cached per dt; the constant drift rides along as an input held at 1
         self._plant = rta.LinearSystem(self.A, np.column_stack([self.B, self.c]))
         self.Ad, self.Bd, self.cd = self._zoh(self.dt)
+        self._filters: dict = {}  # constructed filters per (kind, options), shared by the agents
 
     # -- the contract the service uses --------------------------------------
     def make_filter(self, agent: str, kind: str = "explicit_asif", **opts):
         """A fresh ``rta`` filter for ``agent``; it takes the FULL state."""
         if kind not in self.kinds:
             raise ValueError(f"scenario {self.name!r} supports filter kinds {list(self.kinds)}, not {kind!r}")
-        return self.filter_factory(kind, self.agent_params[self.agent_index(agent)], **opts)
+        params = self.agent_params[self.agent_index(agent)]
+        if not self._share_compiled(opts):
+            return self.filter_factory(kind, params, **opts)
+        # agents differ only by their parameters: one construction, compiled once, per-agent state
+        key = (kind, tuple(sorted((k, id(v)) for k, v in opts.items())))
+        base = self._filters.get(key)
+        if base is None:
+            base = self._filters[key] = self.filter_factory(kind, params, **opts)
+        return base.with_params(params)
+
+    @staticmethod
+    def _share_compiled(opts) -> bool:
+        prop = opts.get("propagator")
+        return prop is None or getattr(prop, "is_jax", False)
 
     def agent_index(self, agent: str) -> int:
         try:
