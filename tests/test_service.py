@@ -314,11 +314,20 @@ def test_streaming_assembles_parts_and_watchdog(demo):
     for a in ("agent2", "agent3"):
         demo.publish_state(a, 0.0, x[sc.agent_slices[a]])
     demo.publish_state("agent1", 0.05, x[sc.agent_slices["agent1"]])
-    demo.publish_desired("agent1", [1.0, 0.5], sc.dt, t=0.05, seq=2)
-    hit = got.wait_for(lambda r: r.seq == 2)[0]
+    # the parts travel on other keys than the desired command: Zenoh does not order them, so
+    # until every part has arrived the only acceptable answer is the flagged no-state fail-safe
+    seq = 2
+    for _ in range(40):
+        demo.publish_desired("agent1", [1.0, 0.5], sc.dt, t=0.05, seq=seq)
+        hit = got.wait_for(lambda r, s=seq: r.seq == s)[0]
+        if hit.status == "ok":
+            break
+        assert hit.status == P.STATUS_FAIL_SAFE and hit.fallback == P.FALLBACK_NO_STATE
+        seq += 1
+        time.sleep(0.05)
     assert hit.status == "ok" and hit.intervening and hit.u[0] == pytest.approx(0.2) and hit.u[1] == 0.5
     # malformed stream messages are reported on rta/<svc>/<agent>/error, not fatal
-    demo.publish_desired("agent1", [1.0, 0.5, 3.0], sc.dt, t=0.1, seq=3)
+    demo.publish_desired("agent1", [1.0, 0.5, 3.0], sc.dt, t=0.1, seq=seq + 1)
     # state stops: after the 0.3 s deadline the watchdog publishes the fail-safe repeatedly
     t_stop = time.monotonic()
     wd = got.wait_for(lambda r: r.fallback == P.FALLBACK_WATCHDOG and r.seq >= 2, timeout=5.0)
@@ -330,8 +339,8 @@ def test_streaming_assembles_parts_and_watchdog(demo):
     assert P.E_LENGTH in errors
     # fresh state: normal filtering again, and the watchdog stops
     demo.publish_state("agent1", 1.0, x[sc.agent_slices["agent1"]])
-    demo.publish_desired("agent1", [0.1, 0.0], sc.dt, t=1.0, seq=10)
-    assert got.wait_for(lambda r: r.seq == 10)[0].status == "ok"
+    demo.publish_desired("agent1", [0.1, 0.0], sc.dt, t=1.0, seq=100)
+    assert got.wait_for(lambda r: r.seq == 100)[0].status == "ok"
     with got.cv:
         n0 = len(got.items)
     time.sleep(0.15)
