@@ -231,3 +231,18 @@ def test_cwh_docking_runs_2000_steps_safely(kind, dim):
     assert min(s["min_phi"].values()) >= 0.0
     assert s["interventions"] > 100  # the aggressive primary really was filtered
     assert float(np.abs(res.us).max()) <= 1.0 + 1e-12
+
+
+def test_external_rollouts_see_the_backup_clipped_to_the_bounds():
+    sim = MismatchedCart()
+    sim.gain = 1.0  # an exact simulator, with no bounds of its own
+    hard_brake = rta.BackupController.stateless(lambda x, p: jnp.array([-5.0]))  # beyond |u| ≤ 1
+    wall = rta.Constraint("wall", lambda x, p: WALL - x[0])
+    f = rta.ImplicitSimplex(double_integrator(), [wall], hard_brake, backup_window=20,
+                            propagator=rta.CallbackPropagator(sim))
+    x = np.array([2.0, 1.5])
+    xs, _, ok = f._host_trajectory(f.state, x, np.array([0.0]), DT, None)
+    model = double_integrator().step(x, np.array([0.0]), DT)  # Simplex starts from the prediction
+    expected = double_integrator().rollout(model, hard_brake, (), 20, DT).xs
+    assert bool(ok)
+    np.testing.assert_allclose(xs, expected, atol=1e-12)

@@ -5,7 +5,6 @@ import pytest
 import scipy.linalg
 
 import rta_service as rta
-from conftest import double_integrator
 
 
 def test_dimensions_are_inferred(di):

@@ -17,8 +17,6 @@ stopped.
 
 from __future__ import annotations
 
-import argparse
-import json
 import signal
 import sys
 import time

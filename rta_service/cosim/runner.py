@@ -186,7 +186,7 @@ def run_local(scenario, kind: str = "implicit_asif", *, fmu=None, plant_mass: fl
             r.last = None
         compile_s = time.perf_counter() - t0
 
-        nc = len(names)
+
         xs = np.empty((steps + 1, x.size))
         us, ud = np.empty((steps, N, m)), np.empty((steps, N, m))
         iv = np.empty((steps, N), bool)

@@ -87,6 +87,14 @@ def trajectory_sensitivities(step, backup, system, xs, cs, dt, p):
     return jnp.concatenate([S0[None], Ss])[:, :n, :]
 
 
+def _clipped(backup: BackupController, system) -> BackupController:
+    def fn(x, c, p):
+        u, c_next = backup(x, c, p)
+        return system.clip(u), c_next
+
+    return BackupController(fn, backup.init, backup.name)
+
+
 def select_points(H: int, window: int, keep_min: int) -> tuple[int, int, int]:
     """Row reduction sizes ``(first, k, total)``: the first ``first`` points, ``k`` minima, the final point."""
     if H + 1 <= window + keep_min + 1:
@@ -138,6 +146,9 @@ class _Implicit(RTAFilter):
         self.rta_state = rta_state
         self._external = not getattr(self.propagator, "is_jax", False)
         self._rta_host = jax.jit(lambda x, p: self._to_rta(x, p))
+        # External simulators get the backup with the system's bounds applied, as the JAX model
+        # and the sensitivities see it, whether or not the simulator clips by itself.
+        self._host_backup = _clipped(backup, system)
         self._compiled_ext: dict[float, Callable] = {}
 
     def _bdt(self, dt):
@@ -178,7 +189,7 @@ class _Implicit(RTAFilter):
         u_try = np.clip(np.asarray(u_des, np.float64), self.system.control_lower, self.system.control_upper)
         try:
             x0 = self._host_start(x, u_try, dt, p)
-            traj = self.propagator.rollout(x0, self.backup, state.c, self.backup_window, self._bdt(dt), p)
+            traj = self.propagator.rollout(x0, self._host_backup, state.c, self.backup_window, self._bdt(dt), p)
             ok = bool(traj.ok)
             xs, cs = traj.xs, traj.cs
         except Exception as exc:  # noqa: BLE001 - an external simulator may fail in any way

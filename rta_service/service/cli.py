@@ -5,7 +5,6 @@ Options given on the command line override the config file.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import signal
 import sys

@@ -213,7 +213,7 @@ class RTAServer:
             self._count_error(rt, exc.code)
             self._publish_error(agent, exc.code, exc.message)
             return exc.code
-        except Exception as exc:  # noqa: BLE001
+        except Exception:  # noqa: BLE001 - logged with its traceback, counted, never fatal
             log.exception("unexpected failure handling state of %s", agent)
             self._count_error(rt, P.E_INTERNAL)
             return P.E_INTERNAL
@@ -248,7 +248,7 @@ class RTAServer:
             self._count_error(rt, exc.code)
             self._publish_error(agent, exc.code, exc.message)
             return None
-        except Exception as exc:  # noqa: BLE001
+        except Exception:  # noqa: BLE001 - logged with its traceback, counted, never fatal
             log.exception("unexpected failure handling desired of %s", agent)
             self._count_error(rt, P.E_INTERNAL)
             return None
