@@ -139,3 +139,21 @@ def test_assembler_and_watchdog():
     assert wd.check(now=101.0) == []  # nothing armed
     wd.arm("a")
     assert wd.check(now=100.2) == [] and wd.check(now=101.0) == ["a"] and seen == ["a"]
+
+
+def test_fail_safe_commands_are_clipped_to_the_filter_bounds():
+    # a user scenario whose fail-safe asks for more thrust than the actuators have
+    import numpy as np
+
+    from rta_service.service.config import ServiceConfig
+    from rta_service.service.server import RTAServer
+    from rta_service.zoo import get_scenario
+
+    sc = get_scenario("docking-2d")
+    sc.fail_safe = lambda agent, x: np.full(sc.control_dim, 5.0)
+    server = RTAServer(sc, ServiceConfig(scenario="docking-2d", warmup=False))  # no Zenoh session yet
+    agent = sc.agents[0]
+    u = server._fail_safe_u(agent, sc.initial_state())
+    np.testing.assert_array_equal(u, np.ones(sc.control_dim))  # |u| ≤ 1 N
+    sc.fail_safe = lambda agent, x: np.full(sc.control_dim, np.nan)  # broken: zero, still in bounds
+    np.testing.assert_array_equal(server._fail_safe_u(agent, sc.initial_state()), np.zeros(sc.control_dim))

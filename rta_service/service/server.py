@@ -117,15 +117,19 @@ class RTAServer:
 
     # ------------------------------------------------------------------ filter core
     def _fail_safe_u(self, agent: str, x: np.ndarray | None) -> np.ndarray:
-        if self.cfg.fail_safe == "zero" or x is None:
-            return np.zeros(self.control_dim)
-        try:
-            u = np.asarray(self.scenario.fail_safe(agent, x), dtype=np.float64).reshape(self.control_dim)
-            if np.all(np.isfinite(u)):
-                return u
-        except Exception:  # noqa: BLE001
-            log.exception("fail_safe(%s) raised; using zero command", agent)
-        return np.zeros(self.control_dim)
+        """The fail-safe command, always within the agent filter's control bounds."""
+        u = np.zeros(self.control_dim)
+        if self.cfg.fail_safe != "zero" and x is not None:
+            try:
+                cand = np.asarray(self.scenario.fail_safe(agent, x), dtype=np.float64).reshape(self.control_dim)
+                if np.all(np.isfinite(cand)):
+                    u = cand
+            except Exception:  # noqa: BLE001
+                log.exception("fail_safe(%s) raised; using zero command", agent)
+        system = getattr(getattr(self.agents.get(agent), "rta", None), "system", None)
+        if system is not None:
+            u = np.clip(u, system.control_lower, system.control_upper)
+        return u
 
     def _run_filter(self, rt: AgentRuntime, seq: int, t: float, x, u_des, dt, payload: bytes | None, t0: float) -> dict:
         """Checks seq/t, runs the filter, updates counters. Caller holds rt.lock.
