@@ -163,16 +163,30 @@ def generic_figure(res, path: Path, title: str = "") -> Path:
         _agent_lines(ax, t, y, res.agents)
         ax.set(ylim=(-0.1 * hi, hi), title=f"{name}: φ (min {y.min():.4g})", xlabel="time [s]", ylabel="φ")
     ax = axs[nc]
-    n = res.xs.shape[1]
-    for j in range(n):
-        ax.plot(t, res.xs[:, j], lw=1.2, label=f"x[{j}]")
-    ax.set(title="state", xlabel="time [s]", ylabel="state (SI units)")
-    ax.legend(fontsize=7, ncol=2)
+    n, m = res.xs.shape[1], res.us.shape[2]
+    axes = "xyz"[:m] if m <= 3 else [str(j) for j in range(m)]
+    if n == 2 * m:  # [positions, velocities], as in the docking and integrator scenarios
+        for j in range(m):
+            ax.plot(t, res.xs[:, j], lw=1.4, color=f"C{j}", label=f"{axes[j]} [m]")
+        ax2 = ax.twinx()
+        for j in range(m):
+            ax2.plot(t, res.xs[:, m + j], lw=0.9, ls="--", color=f"C{j}", label=f"v{axes[j]} [m/s]")
+        ax.set(title="state: position (solid), velocity (dashed)", xlabel="time [s]", ylabel="position [m]")
+        ax2.set_ylabel("velocity [m/s]")
+        lines = ax.get_legend_handles_labels()
+        lines2 = ax2.get_legend_handles_labels()
+        ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=7, ncol=2)
+    else:
+        for j in range(n):
+            ax.plot(t, res.xs[:, j], lw=1.2, label=f"x[{j}]")
+        ax.set(title="state", xlabel="time [s]", ylabel="state")
+        ax.legend(fontsize=7, ncol=2)
     ax = axs[nc + 1]
-    for j in range(res.us.shape[2]):
-        ax.plot(t[:-1], res.us[:, 0, j], lw=1.0, label=f"u[{j}] safe")
-        ax.plot(t[:-1], res.u_des[:, 0, j], lw=0.8, ls=":", label=f"u[{j}] desired")
-    ax.set(title="controls", xlabel="time [s]", ylabel="control (SI units)")
+    unit = "thrust [N]" if res.scenario.startswith("docking") else "control"
+    for j in range(m):
+        ax.plot(t[:-1], res.us[:, 0, j], lw=1.0, color=f"C{j}", label=f"u{axes[j]} safe")
+        ax.plot(t[:-1], res.u_des[:, 0, j], lw=0.8, ls=":", color=f"C{j}", label=f"u{axes[j]} desired")
+    ax.set(title="controls: safe (solid), desired (dotted)", xlabel="time [s]", ylabel=unit)
     ax.legend(fontsize=7, ncol=2)
     for ax in axs[nc + 2 :]:
         ax.axis("off")
