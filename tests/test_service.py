@@ -339,8 +339,18 @@ def test_streaming_assembles_parts_and_watchdog(demo):
     assert P.E_LENGTH in errors
     # fresh state: normal filtering again, and the watchdog stops
     demo.publish_state("agent1", 1.0, x[sc.agent_slices["agent1"]])
-    demo.publish_desired("agent1", [0.1, 0.0], sc.dt, t=1.0, seq=100)
-    assert got.wait_for(lambda r: r.seq == 100)[0].status == "ok"
+    # as above, the fresh state and the command are not ordered: until the state lands, the
+    # only acceptable answer is the watchdog's fail-safe
+    seq = 100
+    for _ in range(40):
+        demo.publish_desired("agent1", [0.1, 0.0], sc.dt, t=1.0, seq=seq)
+        hit = got.wait_for(lambda r, s=seq: r.seq == s)[0]
+        if hit.status == "ok":
+            break
+        assert hit.status == P.STATUS_FAIL_SAFE and hit.fallback == P.FALLBACK_WATCHDOG
+        seq += 1
+        time.sleep(0.02)
+    assert hit.status == "ok"
     with got.cv:
         n0 = len(got.items)
     time.sleep(0.15)
