@@ -10,7 +10,6 @@ SOLVER_FAILED = 2  # iteration cap, numerical breakdown: backup / fail-safe used
 NONFINITE = 3  # NaN/inf in the QP data or the solution: backup / fail-safe used
 INVALID_INPUT = 4  # NaN/inf or wrong shape in x / u_des: fail-safe used
 VERIFY_FAILED = 5  # the solver claimed success but a row or bound is violated
-BACKUP = 6  # Simplex switched to the backup controller (by design, not a failure)
 
 STATUS_NAMES = {
     OK: "ok",
@@ -19,5 +18,4 @@ STATUS_NAMES = {
     NONFINITE: "nonfinite",
     INVALID_INPUT: "invalid_input",
     VERIFY_FAILED: "verify_failed",
-    BACKUP: "backup",
 }

@@ -296,6 +296,23 @@ class Collector:
                 self.cv.wait(0.05)
 
 
+def desired_until_filtered(demo, got, u_des, *, t, seq, waiting, tries=40):
+    """Publish ``u_des`` (seq, seq+1, ...) until the service filters it; return that reply.
+
+    State parts and desired commands travel on different keys, which Zenoh does not order: a
+    command may arrive before the state it needs. Meanwhile every reply must be the fail-safe
+    flagged with ``waiting``, never an unflagged or filtered answer on the wrong state.
+    """
+    for k in range(tries):
+        demo.publish_desired("agent1", u_des, SC.dt, t=t, seq=seq + k)
+        hit = got.wait_for(lambda r, s=seq + k: r.seq == s)[0]
+        if hit.status == "ok":
+            return hit
+        assert hit.status == P.STATUS_FAIL_SAFE and hit.fallback == waiting, hit.raw
+        time.sleep(0.03)
+    raise AssertionError(f"the service never filtered the command after {tries} tries")
+
+
 def test_streaming_assembles_parts_and_watchdog(demo):
     sc = SC
     got = Collector()
@@ -314,17 +331,9 @@ def test_streaming_assembles_parts_and_watchdog(demo):
     for a in ("agent2", "agent3"):
         demo.publish_state(a, 0.0, x[sc.agent_slices[a]])
     demo.publish_state("agent1", 0.05, x[sc.agent_slices["agent1"]])
-    # the parts travel on other keys than the desired command: Zenoh does not order them, so
-    # until every part has arrived the only acceptable answer is the flagged no-state fail-safe
-    seq = 2
-    for _ in range(40):
-        demo.publish_desired("agent1", [1.0, 0.5], sc.dt, t=0.05, seq=seq)
-        hit = got.wait_for(lambda r, s=seq: r.seq == s)[0]
-        if hit.status == "ok":
-            break
-        assert hit.status == P.STATUS_FAIL_SAFE and hit.fallback == P.FALLBACK_NO_STATE
-        seq += 1
-        time.sleep(0.05)
+    # until every part has arrived, the only acceptable answer is the flagged no-state fail-safe
+    hit = desired_until_filtered(demo, got, [1.0, 0.5], t=0.05, seq=2, waiting=P.FALLBACK_NO_STATE)
+    seq = hit.seq
     assert hit.status == "ok" and hit.intervening and hit.u[0] == pytest.approx(0.2) and hit.u[1] == 0.5
     # malformed stream messages are reported on rta/<svc>/<agent>/error, not fatal
     demo.publish_desired("agent1", [1.0, 0.5, 3.0], sc.dt, t=0.1, seq=seq + 1)
@@ -339,18 +348,8 @@ def test_streaming_assembles_parts_and_watchdog(demo):
     assert P.E_LENGTH in errors
     # fresh state: normal filtering again, and the watchdog stops
     demo.publish_state("agent1", 1.0, x[sc.agent_slices["agent1"]])
-    # as above, the fresh state and the command are not ordered: until the state lands, the
-    # only acceptable answer is the watchdog's fail-safe
-    seq = 100
-    for _ in range(40):
-        demo.publish_desired("agent1", [0.1, 0.0], sc.dt, t=1.0, seq=seq)
-        hit = got.wait_for(lambda r, s=seq: r.seq == s)[0]
-        if hit.status == "ok":
-            break
-        assert hit.status == P.STATUS_FAIL_SAFE and hit.fallback == P.FALLBACK_WATCHDOG
-        seq += 1
-        time.sleep(0.02)
-    assert hit.status == "ok"
+    # until the fresh state lands, the only acceptable answer is the watchdog's fail-safe
+    assert desired_until_filtered(demo, got, [0.1, 0.0], t=1.0, seq=100, waiting=P.FALLBACK_WATCHDOG).status == "ok"
     with got.cv:
         n0 = len(got.items)
     time.sleep(0.15)

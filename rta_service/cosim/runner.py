@@ -66,13 +66,11 @@ class Monitor:
     def __init__(self, scenario, kind: str = "explicit_asif", filt=None):
         import jax
 
-        from rta_service.sim.runner import _values_fn
-
         self.scenario = scenario
         self.filter = scenario.make_filter(scenario.agents[0], kind) if filt is None else filt
         self.names = tuple(self.filter.constraint_names)
         N = len(scenario.agents)
-        self._fn = jax.jit(jax.vmap(jax.vmap(_values_fn(self.filter), in_axes=(None, 0), axis_size=N), in_axes=(0, None)))
+        self._fn = jax.jit(jax.vmap(jax.vmap(self.filter.constraint_values, in_axes=(None, 0), axis_size=N), in_axes=(0, None)))
         self._P = scenario.stacked_params()
 
     def warm(self, T: int) -> "Monitor":
@@ -85,10 +83,6 @@ class Monitor:
 
         h, phi = self._fn(jnp.asarray(xs), self._P)
         return np.asarray(h), np.asarray(phi)
-
-
-def _values_over_time(filt, scenario, xs):
-    return Monitor(scenario, filt=filt)(xs)
 
 
 def _position_velocity_split(scenario):
@@ -219,7 +213,7 @@ def run_local(scenario, kind: str = "implicit_asif", *, fmu=None, plant_mass: fl
         run_s = time.perf_counter() - t0
         if progress and steps % progress_every:
             progress(steps % progress_every)
-        h, phi = _values_over_time(filters[0], scenario, xs)
+        h, phi = Monitor(scenario, filt=filters[0])(xs)
         mm = {"plant_mass": plant_mass, "propagator_mass": pm if implicit else None,
               "model_mass": 12.0, "one_step": one_step_mismatch(scenario, plant.prediction_error)}
         if implicit and mismatch:

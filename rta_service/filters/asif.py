@@ -23,7 +23,7 @@ from rta_service.filters.base import (
 from rta_service.filters.safety_qp import slack_layout, solve_safety_qp
 
 
-def probe_states(n: int, extra=None, count: int = 4, seed: int = 0) -> list[np.ndarray]:
+def declaration_probes(n: int, extra=None, count: int = 4, seed: int = 0) -> list[np.ndarray]:
     """States at which constraint declarations are checked (seeded, away from the origin)."""
     rng = np.random.default_rng(seed)
     probes = [rng.normal(size=n) * (1.0 + 3.0 * k) for k in range(count)]
@@ -91,7 +91,7 @@ class ExplicitASIF(RTAFilter):
         self.qp_options = dict(qp_options or {})
         self._layout = slack_layout([c.slack_weight for c in self.constraints] + [None] * len(self.rows))
         for c in self.constraints:
-            c.check_relative_degree(system, self.params, probe_states_for(system, probe_states))
+            c.check_relative_degree(system, self.params, declaration_probes(system.n, probe_states))
         self._object_setup()
 
     def barrier_rows(self, state, x, p):
@@ -132,6 +132,3 @@ class ExplicitASIF(RTAFilter):
         )
         return d.u, state._replace(c=d.c), info
 
-
-def probe_states_for(system, extra):
-    return probe_states(system.n, extra)

@@ -151,6 +151,13 @@ def pack_info(u, info: FilterInfo) -> jax.Array:
     )
 
 
+def constraint_values_at(constraints, x, p):
+    """``(h, φ)`` of ``constraints`` at the RTA state ``x`` (empty arrays for none)."""
+    if not constraints:
+        return jnp.zeros(0), jnp.zeros(0)
+    return jnp.stack([c.value(x, p) for c in constraints]), jnp.stack([c.monitor(x, p) for c in constraints])
+
+
 def all_finite(*arrays) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in arrays]))
 
@@ -259,11 +266,7 @@ class RTAFilter:
     def constraint_values(self, x, p=None):
         """``(h, φ)`` of every constraint at ``x`` (the filter's input state; ``rta_state`` applied). Pure JAX."""
         p = self.params if p is None else p
-        x = self._to_rta(x, p)
-        cons = self.constraints
-        if not cons:
-            return jnp.zeros(0), jnp.zeros(0)
-        return jnp.stack([c.value(x, p) for c in cons]), jnp.stack([c.monitor(x, p) for c in cons])
+        return constraint_values_at(self.constraints, self._to_rta(x, p), p)
 
     def fallback_action(self, state, x, p=None):
         """``(u, state', mode)``: the backup action at ``x`` (or the fail-safe), as a failed decision gets.

@@ -32,6 +32,7 @@ from rta_service.filters.base import (
     SOURCE_JAX,
     SOURCE_MODEL_FALLBACK,
     FilterInfo,
+    constraint_values_at,
     RTAFilter,
     decide,
     default_fail_safe,
@@ -157,11 +158,6 @@ class _Implicit(RTAFilter):
     def _model_rollout(self, x0, c0, dt, p) -> Trajectory:
         return self.model.rollout(x0, self.backup, c0, self.backup_window, self._bdt(dt), p)
 
-    def _values(self, x, p):
-        h = jnp.stack([c.value(x, p) for c in self.constraints])
-        phi = jnp.stack([c.monitor(x, p) for c in self.constraints])
-        return h, phi
-
     # -- the trajectory: JAX, external, or the model standing in -----------
     def _start(self, x, u_try, dt, p):
         """Where the backup trajectory starts (x for ASIF, the one-step prediction for Simplex)."""
@@ -283,7 +279,7 @@ class ImplicitSimplex(_Implicit):
         state = state._replace(c=c_next, latch=latch)
         xr = jnp.asarray(x, jnp.float64)
         d = decide(self.system, jnp.asarray(u_des, jnp.float64), u, status, mode, self.backup, self.fail_safe, xr, state.c, p, defer=defer)
-        h, phi = self._values(x_in, p)
+        h, phi = constraint_values_at(self.constraints, x_in, p)
         info = FilterInfo(d.intervening, violated, h, phi, d.status, d.fallback, d.mode, points, source)
         return d.u, state._replace(c=d.c), info
 
@@ -420,7 +416,7 @@ class ImplicitASIF(_Implicit):
         status = jnp.where(finite, qp.status, S.INVALID_INPUT)
         xr = jnp.asarray(x, jnp.float64)
         d = decide(self.system, jnp.asarray(u_des, jnp.float64), qp.u, status, MODE_QP, self.backup, self.fail_safe, xr, state.c, p, defer=defer)
-        h, phi = self._values(x_in, p)
+        h, phi = constraint_values_at(self.constraints, x_in, p)
         info = FilterInfo(
             d.intervening, qp.active & (status == S.OK), h, phi, d.status, d.fallback, d.mode,
             jnp.concatenate(pts), source,

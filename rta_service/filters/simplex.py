@@ -16,18 +16,13 @@ from rta_service.filters.base import (
     MODE_BACKUP,
     MODE_PRIMARY,
     SOURCE_NONE,
+    constraint_values_at,
     FilterInfo,
     RTAFilter,
     decide,
     default_fail_safe,
     prepare_inputs,
 )
-
-
-def constraint_values(constraints, x, p):
-    h = jnp.stack([c.value(x, p) for c in constraints])
-    phi = jnp.stack([c.monitor(x, p) for c in constraints])
-    return h, phi
 
 
 def switch_decision(system, state, backup, unsafe_now, u_des_clipped, x, p, latch_steps):
@@ -104,8 +99,8 @@ class ExplicitSimplex(RTAFilter):
         x = self._to_rta(x, p)
         x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
         u_try = self.system.clip(u_in)
-        h, phi = constraint_values(self.constraints, x_in, p)
-        h_next, _ = constraint_values(self.constraints, self.propagator.step(x_in, u_try, dt, p), p)
+        h, phi = constraint_values_at(self.constraints, x_in, p)
+        h_next, _ = constraint_values_at(self.constraints, self.propagator.step(x_in, u_try, dt, p), p)
         violated = state.enabled & ~(h_next >= 0)
         u, c_next, latch, mode, status = switch_decision(
             self.system, state, self.backup, jnp.any(violated), u_try, x_in, p, self.latch_steps

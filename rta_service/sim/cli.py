@@ -85,10 +85,8 @@ def sample_safe(sc, kind: str, count: int, seed: int) -> tuple[np.ndarray, int]:
     import jax
     import jax.numpy as jnp
 
-    from rta_service.sim.runner import _values_fn
-
     filt = sc.make_filter(sc.agents[0], kind)
-    vals = jax.jit(jax.vmap(jax.vmap(_values_fn(filt), in_axes=(None, 0), axis_size=len(sc.agents)), in_axes=(0, None)))
+    vals = jax.jit(jax.vmap(jax.vmap(filt.constraint_values, in_axes=(None, 0), axis_size=len(sc.agents)), in_axes=(0, None)))
     P = sc.stacked_params()
     rng = np.random.default_rng(seed)
     keep, tried = [], 0

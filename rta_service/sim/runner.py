@@ -88,12 +88,6 @@ def _agent_filter(scenario, kind, opts):
     return scenario.make_filter(scenario.agents[0], kind, **opts)
 
 
-def _values_fn(filt):
-    """``(h, phi)`` of the filter's constraints at ``x`` with parameters ``p``."""
-
-    return filt.constraint_values
-
-
 def _stack_states(filt, N):
     s0 = filt.init()
     return jax.tree_util.tree_map(lambda a: jnp.stack([jnp.asarray(a)] * N), s0)
@@ -146,7 +140,7 @@ def simulate_scan(scenario, kind: str = "explicit_asif", steps: int | None = Non
     N = len(scenario.agents)
     filt = _agent_filter(scenario, kind, filter_opts)
     step, P = make_step(scenario, filt, dt)
-    values = jax.vmap(_values_fn(filt), in_axes=(None, 0), axis_size=N)
+    values = jax.vmap(filt.constraint_values, in_axes=(None, 0), axis_size=N)
     chunks = max(1, min(int(chunks), steps))
     L = -(-steps // chunks)
 
@@ -230,7 +224,7 @@ def simulate_loop(scenario, kind: str = "explicit_asif", steps: int | None = Non
             progress(progress_every)
     xs[steps] = x
     run_s = time.perf_counter() - t0
-    fv = jax.jit(jax.vmap(_values_fn(filters[0]), in_axes=(None, 0), axis_size=N))
+    fv = jax.jit(jax.vmap(filters[0].constraint_values, in_axes=(None, 0), axis_size=N))
     hT, phiT = fv(jnp.asarray(x), scenario.stacked_params())
     h[steps], phi[steps] = np.asarray(hT), np.asarray(phiT)
     if progress and steps % progress_every:
@@ -262,7 +256,7 @@ def simulate_batch(scenario, x0s, kind: str = "explicit_asif", steps: int | None
     N = len(scenario.agents)
     filt = _agent_filter(scenario, kind, filter_opts)
     step, P = make_step(scenario, filt, dt)
-    values = jax.vmap(_values_fn(filt), in_axes=(None, 0), axis_size=N)
+    values = jax.vmap(filt.constraint_values, in_axes=(None, 0), axis_size=N)
     nc = len(filt.constraint_names)
 
     def episode(x0):

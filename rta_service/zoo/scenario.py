@@ -135,7 +135,6 @@ class Scenario:
 def standard_factory(system, explicit, implicit, backup, backup_window: int, dt: float):
     """The four RTA kinds over one system: explicit ones use the control-invariant
     constraints ``explicit``, implicit ones the allowable-set constraints ``implicit``."""
-    system.discretize(dt)  # exact ZOH computed outside any trace (see docs/zoo.md, core note)
 
     def make(kind, params, **opts):
         if kind == "explicit_asif":
