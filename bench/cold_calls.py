@@ -15,30 +15,17 @@ import argparse
 import json
 import platform
 import statistics
-import time
 
 import jax
 import numpy as np
 
 from rta_service.zoo import get_scenario
+from service_latency import paced  # the same pacing as the service benchmark (bench/ is on sys.path)
 
 
 def timed(fn, n: int, period: float) -> float:
     """Median seconds of ``fn()`` over ``n`` calls started ``period`` apart (0: back to back)."""
-    lat = []
-    nxt = time.perf_counter()
-    for _ in range(n):
-        nxt += period
-        t0 = time.perf_counter()
-        fn()
-        lat.append(time.perf_counter() - t0)
-        while True:
-            left = nxt - time.perf_counter()
-            if left <= 0:
-                break
-            if left > 0.0003:
-                time.sleep(left - 0.0002)
-    return statistics.median(lat)
+    return statistics.median(paced(lambda k: fn(), n, period))
 
 
 def main() -> None:
