@@ -337,7 +337,6 @@ class RTAFilter:
         self._state_size = sum(int(np.prod(shape)) for shape, _ in self._state_leaves)
         self._compiled: dict[float, Callable] = {}
         self._defer_on = self._defers()
-        self._x_shape, self._u_shape = (self.system.n,), (self.system.m,)
         self._flat = np.asarray(self._flat_state(self.init()))
         labels = self.row_labels
         m, k, nc = self.system.m, len(labels), len(self.constraint_names)
@@ -470,15 +469,8 @@ class RTAFilter:
                 or a ``dt`` that is not a positive finite number.
         """
         system = self.system
-        # float64 numpy vectors of the right shape skip the checking calls (about 1 µs a call)
-        if x.__class__ is np.ndarray and x.dtype is _F64 and x.shape == self._x_shape and self.state_converter is None:
-            xv = x
-        else:
-            xv = self._as_state_vector(x, check_finite=False)
-        if u_des.__class__ is np.ndarray and u_des.dtype is _F64 and u_des.shape == self._u_shape:
-            uv = u_des
-        else:
-            uv = _checked_vector(u_des, system.m, "u_des", check_finite=False)
+        xv = self._as_state_vector(x, check_finite=False)
+        uv = _checked_vector(u_des, system.m, "u_des", check_finite=False)
         inputs = np.concatenate([self._flat, xv, uv])  # the filter state is always finite
         if _any_nonfinite(inputs):
             _raise_if_nonfinite(xv, "state")
