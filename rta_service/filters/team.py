@@ -81,10 +81,9 @@ class TeamFilter:
         return inputs[: N * k].reshape(N, k), inputs[N * k : N * k + n], inputs[N * k + n :].reshape(N, m)
 
     def _vmapped(self, key, one):
-        fn = self._compiled.get(key)
-        if fn is None:
-            batched = jax.vmap(one, in_axes=(0, None, 0, 0))
-            fn = self._compiled[key] = jax.jit(lambda inputs, P: batched(*self._split(inputs), P))
+        """Compile ``one`` (a per-agent flat program) vmapped over the agents, and keep it under ``key``."""
+        batched = jax.vmap(one, in_axes=(0, None, 0, 0))
+        fn = self._compiled[key] = jax.jit(lambda inputs, P: batched(*self._split(inputs), P))
         return fn
 
     def _packed_step(self, dt: float):
