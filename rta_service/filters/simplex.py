@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import rta_service._x64  # noqa: F401
+from rta_service import small
 from rta_service import status as S
 from rta_service.backup import BackupController
 from rta_service.constraints import Constraint, unique_names
@@ -100,11 +101,16 @@ class ExplicitSimplex(RTAFilter):
         x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
         u_try = self.system.clip(u_in)
         h, phi = constraint_values_at(self.constraints, x_in, p)
-        h_next, _ = constraint_values_at(self.constraints, self.propagator.step(x_in, u_try, dt, p), p)
+        x_next = self.propagator.step(x_in, u_try, dt, p)
+        h_next, _ = constraint_values_at(self.constraints, x_next, p)
         violated = state.enabled & ~(h_next >= 0)
         u, c_next, latch, mode, status = switch_decision(
             self.system, state, self.backup, jnp.any(violated), u_try, x_in, p, self.latch_steps
         )
+        # A non-finite prediction or constraint value is not a verdict: "violated" by NaN would
+        # pass as an ordinary switch to the backup with status ok.
+        checked = small.all_finite(x_next, h_next, h, phi)
+        status = jnp.where(checked, status, S.NONFINITE)
         status = jnp.where(finite, status, S.INVALID_INPUT)
         state = state._replace(c=c_next, latch=latch)
         d = decide(self.system, jnp.asarray(u_des, jnp.float64), u, status, mode, self.backup, self.fail_safe, jnp.asarray(x, jnp.float64), state.c, p,
