@@ -171,7 +171,7 @@ def barrier_margins(filt, x, u, p):
     return np.array([float(jax.grad(c.h)(x, p) @ xdot + c.strengthen(c.h(x, p))) for c in filt.constraints])
 
 
-def check_decision(filt, kind, x, u_des, p, target, poison, u, status, h, trajectory=None):
+def check_decision(filt, kind, x, u_des, p, target, poison, u, status, h):
     lo, hi = filt.system.control_lower, filt.system.control_upper
     u = np.asarray(u)
     assert np.all(np.isfinite(u)), f"non-finite action {u}"
@@ -179,20 +179,26 @@ def check_decision(filt, kind, x, u_des, p, target, poison, u, status, h, trajec
     poisoned = target not in ("none", "sim") and not np.isfinite(poison)
     if poisoned:
         assert status != "ok", f"{target} poisoned with {poison} but the decision reports ok (u={u})"
-    if status == "ok":
-        assert np.all(np.isfinite(np.asarray(h))), f"ok with non-finite constraint values {h}"
-        if kind.startswith("explicit_asif"):
-            margins = barrier_margins(filt, jnp.asarray(x), jnp.asarray(u), p)
-            scale = 1.0 + np.abs(margins)
-            assert np.all(margins >= -1e-6 * scale), f"ok, but a barrier row is violated: {margins}"
-    u_clipped = np.clip(np.where(np.isfinite(u_des), u_des, 0.0), lo, hi)
-    if not np.array_equal(u_clipped, u_des):  # outside the bounds or non-finite: never passed as given
-        assert not np.array_equal(u, u_des)
+    ok = status == "ok"
+    assert not ok or np.all(np.isfinite(np.asarray(h))), f"ok with non-finite constraint values {h}"
+    if kind.startswith("explicit_asif"):  # an ok answer satisfies every barrier row, checked here
+        margins = barrier_margins(filt, jnp.asarray(x), jnp.asarray(u), p) if ok else np.zeros(0)
+        assert np.all(margins >= -1e-6 * (1.0 + np.abs(margins))), f"ok, but a barrier row is violated: {margins}"
+    outside = not np.array_equal(np.clip(np.where(np.isfinite(u_des), u_des, 0.0), lo, hi), u_des)
+    assert not (outside and np.array_equal(u, u_des)), "a command outside the bounds was passed as given"
+    return status
+
+
+def assert_exercised(seen: list[str]) -> None:
+    """The implications above were tested, not vacuous: some decisions were ok, some refused."""
+    assert seen.count("ok") >= 3, seen
+    assert len(seen) - seen.count("ok") >= 3, seen
 
 
 @pytest.mark.parametrize("kind,n,m", CASES, ids=[f"{k}-{n}x{m}" for k, n, m in CASES])
 def test_functional_step_fails_closed(kind, n, m):
     filt, step = filter_and_step(kind, n, m)
+    seen: list[str] = []
 
     @settings(settings.get_profile(PROFILE))
     @given(problems(n, m))
@@ -201,16 +207,18 @@ def test_functional_step_fails_closed(kind, n, m):
         p, x, u_des = inject(p, x, u_des, "none" if target == "sim" else target, poison, where)
         u, _, info = step(filt.init(), jnp.asarray(x), jnp.asarray(u_des), p)
         status = rta.status.STATUS_NAMES[int(info.status)]
-        check_decision(filt, kind, x, u_des, p, target, poison, u, status, info.h)
-        if target in ("x", "u_des") and not np.isfinite(poison):
-            assert status == "invalid_input"
-            assert bool(info.fallback)
+        seen.append(check_decision(filt, kind, x, u_des, p, target, poison, u, status, info.h))
+        invalid = target in ("x", "u_des") and not np.isfinite(poison)
+        assert (status == "invalid_input") == invalid, (target, poison, status)
+        assert bool(info.fallback) == (status != "ok")
 
     prop()
+    assert_exercised(seen)
 
 
 def test_object_form_with_a_lying_simulator_fails_closed():
     filt = build("implicit_asif_external", 2, 1)
+    seen: list[str] = []
 
     @settings(settings.get_profile(PROFILE))
     @given(problems(2, 1))
@@ -227,9 +235,12 @@ def test_object_form_with_a_lying_simulator_fails_closed():
             res = filt.filter(x, u_des, DT, p)
         finally:
             Poison.value = 0.0
-        check_decision(filt, "implicit_asif_external", x, u_des, p, target, poison, res.u, res.status,
-                       list(res.values.values()))
-        if target == "sim" and not np.isfinite(poison):
-            assert res.trajectory == "model_fallback", "the simulator's non-finite trajectory was used"
+        seen.append(check_decision(filt, "implicit_asif_external", x, u_des, p, target, poison, res.u, res.status,
+                                   list(res.values.values())))
+        assert (res.fallback is None) == (res.status == "ok")
+        lied = target == "sim" and not np.isfinite(poison)
+        assert not lied or res.trajectory == "model_fallback", "the simulator's non-finite trajectory was used"
+        assert target != "none" or res.trajectory == "external", res.trajectory
 
     prop()
+    assert_exercised(seen)
