@@ -12,7 +12,10 @@ def _chief_distance(res):
     return np.linalg.norm(P, axis=2).min()
 
 
-@pytest.mark.parametrize("hocbf,expected", [(False, 10.0), (True, 10.85)])
+# measured here (after the velocity barriers report and enforce their own axis): min chief
+# distance 10.0028 m / 10.8519 m (HOCBF), 9,960 of 10,000 deputy steps intervened in both;
+# the reference run: about 10.0 / 10.85 m, 9,959 steps
+@pytest.mark.parametrize("hocbf,expected", [(False, 10.0028), (True, 10.8519)])
 def test_inspection_reproduces_reference(hocbf, expected):
     res = simulate_scan(get_scenario("inspection", hocbf=hocbf))
     s = res.summary()
@@ -21,6 +24,7 @@ def test_inspection_reproduces_reference(hocbf, expected):
     assert s["fallbacks"] == 0
     d = _chief_distance(res)
     assert d >= 10.0
-    assert d == pytest.approx(expected, abs=0.15)
-    # the reference run intervened on 9,959 of 10,000 deputy steps
-    assert 9800 <= s["interventions"] <= 10000
+    assert d == pytest.approx(expected, abs=0.001)
+    assert d == pytest.approx(10.85 if hocbf else 10.0, abs=0.01)  # the reference run's figure
+    # the reference run intervened on 9,959 of 10,000 deputy steps; this one on 9,960
+    assert 9955 <= s["interventions"] <= 9965

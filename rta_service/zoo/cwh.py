@@ -139,6 +139,60 @@ def _zoh_bounds(z, dt):
     return a0, a_b, 0.5 * dt**2 * adot_b
 
 
+def _pair_h(zi, zj):
+    """Deputy-pair h: ``sqrt(4·a_max·(‖Δp‖ − 10)) + Δp·Δv/‖Δp‖`` (both deputies brake)."""
+    dp, dv = zi[:3] - zj[:3], zi[3:6] - zj[3:6]
+    d = jnp.linalg.norm(dp)
+    return sroot(4 * A_MAX * (d - R_COLLIDE)) + dp @ dv / d
+
+
+def deputy_collision(k: int, alpha) -> rta.Constraint:
+    """``deputy_collision_k``: collision with the k-th next deputy (cyclically), over the
+    deputy-first state; its row is this deputy's half of ``ḣ + α(h) ≥ 0`` (see
+    :func:`inspection_constraints`)."""
+    A1j = jnp.asarray(cwh_matrices(3)[0])
+    lo, hi = 6 * k, 6 * k + 6
+
+    def h(x, p):
+        return _pair_h(x[:6], x[lo:hi])
+
+    def phi(x, p):
+        return jnp.linalg.norm(x[:3] - x[lo : lo + 3]) - R_COLLIDE
+
+    def row(x, p):
+        zi, zj = x[:6], x[lo:hi]
+        val, gi = jax.value_and_grad(_pair_h)(zi, zj)  # own block's gradient only
+        return gi[3:6] / MASS, -(gi @ (A1j @ zi) + 0.5 * alpha(val))
+
+    return rta.Constraint(f"deputy_collision_{k}", h, alpha=alpha, phi=phi, row=row)
+
+
+def velocity_limit(k: int, alpha, margin: float = SAMPLING_MARGIN, dt: float = 1.0) -> rta.Constraint:
+    """``velocity_<axis>``: ``φ = v_max² − v_k²`` of this deputy's own axis ``k`` (h: φ − margin);
+    the row is the continuous CBF row tightened by the sampled-data row (docs/zoo.md)."""
+    axis = "xyz"[k]
+
+    def phi(x, p):
+        return V_MAX**2 - x[3 + k] ** 2
+
+    def h(x, p):
+        return phi(x, p) - margin
+
+    def row(x, p):
+        vk = x[3 + k]
+        a0, _, rho = _zoh_bounds(x, dt)
+        e = jnp.zeros(3).at[k].set(1.0)
+        # continuous CBF: ḣ = −2·v_k·(a0_k + u_k/m) ≥ −α(h)
+        a = -2 * vk * e / MASS
+        b_cbf = 2 * vk * a0[k] - alpha(h(x, p))
+        # sampled data (exact up to rho, linear in u): σ·(v_k + dt·a_k(0)) ≤ V' = √(V² − margin) − rho
+        sig, vlim = jnp.sign(vk), jnp.sqrt(V_MAX**2 - margin) - rho
+        b_dt = 2 * jnp.abs(vk) * (jnp.abs(vk) + sig * dt * a0[k] - vlim) / dt
+        return a, jnp.maximum(b_cbf, b_dt)
+
+    return rta.Constraint(f"velocity_{axis}", h, alpha=alpha, phi=phi, row=row)
+
+
 def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING_MARGIN,
                            dt: float = 1.0) -> list[rta.Constraint]:
     """The ten (for N = 5) constraints of one deputy, over the reordered full state.
@@ -155,8 +209,6 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
       (derivation in docs/zoo.md, "Sampled data"). Both rows have the same direction in u,
       so one row with the larger right-hand side enforces both.
     """
-    A1, _ = cwh_matrices(3)
-    A1j = jnp.asarray(A1)
     dep_alpha = rta.PolynomialAlpha(0.01, 0.001)
     speed_alpha = rta.PolynomialAlpha(0.1, 0.1)
     vel_alpha = rta.PolynomialAlpha(0.1, 0.01)
@@ -174,27 +226,7 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
     else:
         cs = [rta.Constraint("chief_collision", chief, alpha=(0.01, 0.001), phi=chief_phi)]
 
-    def pair_h(zi, zj):
-        dp, dv = zi[:3] - zj[:3], zi[3:6] - zj[3:6]
-        d = jnp.linalg.norm(dp)
-        return sroot(4 * A_MAX * (d - R_COLLIDE)) + dp @ dv / d
-
-    for k in range(1, N):  # the k-th next deputy (cyclically)
-        def dep(x, p, k=k):
-            z = x
-            return pair_h(z[:6], z[6 * k : 6 * k + 6])
-
-        def dep_phi(x, p, k=k):
-            z = x
-            return jnp.linalg.norm(z[:3] - z[6 * k : 6 * k + 3]) - R_COLLIDE
-
-        def dep_row(x, p, k=k):
-            z = x
-            zi, zj = z[:6], z[6 * k : 6 * k + 6]
-            val, gi = jax.value_and_grad(pair_h)(zi, zj)  # own block's gradient only
-            return gi[3:6] / MASS, -(gi @ (A1j @ zi) + 0.5 * dep_alpha(val))
-
-        cs.append(rta.Constraint(f"deputy_collision_{k}", dep, alpha=dep_alpha, phi=dep_phi, row=dep_row))
+    cs += [deputy_collision(k, dep_alpha) for k in range(1, N)]  # the k-th next deputy (cyclically)
 
     def speed(x, p):
         z = x
@@ -231,27 +263,7 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
         return sun_angle(z[:3], z[-1]) - SUN_HALF_ANGLE
 
     cs.append(rta.Constraint("sun_avoidance", sun, alpha=(0.001, 0.0001), phi=sun_phi))
-    for k, axis in enumerate("xyz"):
-        def vel(x, p, k=k):
-            return V_MAX**2 - x[3 + k] ** 2
-
-        def vel_h(x, p, k=k):
-            return vel(x, p) - margin
-
-        def vel_row(x, p, k=k):
-            z = x
-            vk = z[3 + k]
-            a0, _, rho = _zoh_bounds(z, dt)
-            e = jnp.zeros(3).at[k].set(1.0)
-            # continuous CBF: ḣ = −2·v_k·(a0_k + u_k/m) ≥ −α(h)
-            a = -2 * vk * e / MASS
-            b_cbf = 2 * vk * a0[k] - vel_alpha(vel_h(x, p))
-            # sampled data (exact up to rho, linear in u): σ·(v_k + dt·a_k(0)) ≤ V' = √(V² − margin) − rho
-            sig, vlim = jnp.sign(vk), jnp.sqrt(V_MAX**2 - margin) - rho
-            b_dt = 2 * jnp.abs(vk) * (jnp.abs(vk) + sig * dt * a0[k] - vlim) / dt
-            return a, jnp.maximum(b_cbf, b_dt)
-
-        cs.append(rta.Constraint(f"velocity_{axis}", vel_h, alpha=vel_alpha, phi=vel, row=vel_row))
+    cs += [velocity_limit(k, vel_alpha, margin, dt) for k in range(3)]  # one per own axis
     return cs
 
 
@@ -368,6 +380,24 @@ DOCK_V0, DOCK_V1 = 0.2, 2 * MEAN_MOTION  # speed limit v0 + v1‖p‖
 DOCK_V_LIMIT = 2.0  # per-axis velocity limit [m/s]
 
 
+def docking_velocity_limit(dim: int, k: int):
+    """``h(x, p) = v_limit² − v_k²`` of axis ``k`` of a ``dim``-D docking state ``[p, v]``."""
+
+    def h(x, p):
+        return DOCK_V_LIMIT**2 - x[dim + k] ** 2
+
+    return h
+
+
+def tightened(fn, offset: float):
+    """``h(x, p) = fn(x, p) − offset`` (an allowable set shrunk by a constant)."""
+
+    def h(x, p):
+        return fn(x, p) - offset
+
+    return h
+
+
 def docking(dim: int = 3, steps: int = 1500, x0=None, margin: float = 0.05) -> Scenario:
     """Docking at the chief: distance-dependent speed limit and per-axis velocity limits.
 
@@ -379,13 +409,10 @@ def docking(dim: int = 3, steps: int = 1500, x0=None, margin: float = 0.05) -> S
     def speed(x, p):
         return DOCK_V0 + DOCK_V1 * snorm(x[:dim]) - snorm(x[dim:])
 
-    def vel(k):
-        return lambda x, p: DOCK_V_LIMIT**2 - x[dim + k] ** 2
-
     axes = "xyz"[:dim]
     explicit = [rta.Constraint("speed_limit", lambda x, p: speed(x, p) - margin, alpha=(0.05, 0.1), phi=speed)]
-    explicit += [rta.Constraint(f"velocity_{a}", vel(k), alpha=(0.05, 0.1)) for k, a in enumerate(axes)]
-    implicit = [rta.Constraint(c.name, lambda x, p, c=c: c.monitor(x, p) - 0.2 * margin, alpha=(0.5, 0.0), phi=c.monitor)
+    explicit += [rta.Constraint(f"velocity_{a}", docking_velocity_limit(dim, k), alpha=(0.05, 0.1)) for k, a in enumerate(axes)]
+    implicit = [rta.Constraint(c.name, tightened(c.monitor, 0.2 * margin), alpha=(0.5, 0.0), phi=c.monitor)
                 for c in explicit]
 
     # Backup: stop. Cancel the CWH drift and damp the velocity (LQR on v̇ = w, Q = I, R = 100·I).

@@ -26,17 +26,24 @@ def double_integrator(dim: int) -> rta.LinearSystem:
     return rta.LinearSystem(A, B, u_min=-U_MAX, u_max=U_MAX)
 
 
+def wall(dim: int, k: int, s: float):
+    """``(h, φ)`` of the wall on axis ``k``, side ``s`` (+1 upper, −1 lower)."""
+
+    def phi(x, p):  # distance to the wall
+        return WALL - s * x[k]
+
+    def h(x, p):  # still able to stop before the wall
+        return sroot(2 * A_BRAKE * (WALL - MARGIN - s * x[k])) - s * x[dim + k]
+
+    return h, phi
+
+
 def wall_constraints(dim: int):
     """``(explicit, implicit)`` constraint lists: two walls per axis."""
     explicit, implicit = [], []
     for k, axis in enumerate("xyz"[:dim]):
         for side, s in (("upper", 1.0), ("lower", -1.0)):
-            def phi(x, p, k=k, s=s):  # distance to the wall
-                return WALL - s * x[k]
-
-            def h(x, p, k=k, s=s):  # still able to stop before the wall
-                return sroot(2 * A_BRAKE * (WALL - MARGIN - s * x[k])) - s * x[dim + k]
-
+            h, phi = wall(dim, k, s)
             name = f"wall_{axis}_{side}"
             explicit.append(rta.Constraint(name, h, alpha=(1.0, 0.0), phi=phi))
             implicit.append(rta.Constraint(name, phi, alpha=(5.0, 0.0)))
