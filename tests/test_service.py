@@ -308,7 +308,8 @@ def desired_until_filtered(demo, got, u_des, *, t, seq, waiting, tries=40):
         hit = got.wait_for(lambda r, s=seq + k: r.seq == s)[0]
         if hit.status == "ok":
             return hit
-        assert hit.status == P.STATUS_FAIL_SAFE and hit.fallback == waiting, hit.raw
+        waits = waiting if isinstance(waiting, tuple) else (waiting,)
+        assert hit.status == P.STATUS_FAIL_SAFE and hit.fallback in waits, hit.raw
         time.sleep(0.03)
     raise AssertionError(f"the service never filtered the command after {tries} tries")
 
@@ -346,10 +347,14 @@ def test_streaming_assembles_parts_and_watchdog(demo):
     assert len(wd) >= 3 and wd[0][0] - t_stop >= 0.25
     assert all(r.status == P.STATUS_FAIL_SAFE and np.all(r.u == 0) for _, r in wd)
     assert P.E_LENGTH in errors
-    # fresh state: normal filtering again, and the watchdog stops
-    demo.publish_state("agent1", 1.0, x[sc.agent_slices["agent1"]])
-    # until the fresh state lands, the only acceptable answer is the watchdog's fail-safe
-    assert desired_until_filtered(demo, got, [0.1, 0.0], t=1.0, seq=100, waiting=P.FALLBACK_WATCHDOG).status == "ok"
+    # fresh state: normal filtering again, and the watchdog stops. Every part must be fresh:
+    # agent1's alone is not enough (the other parts are past their deadline too)
+    demo.publish_state("agent1", 1.0, x[sc.agent_slices["agent1"]], shared=x[sc.shared_slice])
+    for a in ("agent2", "agent3"):
+        demo.publish_state(a, 1.0, x[sc.agent_slices[a]])
+    # until the fresh parts land, the only acceptable answer is the flagged fail-safe
+    assert desired_until_filtered(demo, got, [0.1, 0.0], t=1.0, seq=100,
+                                  waiting=(P.FALLBACK_WATCHDOG, P.FALLBACK_STALE)).status == "ok"
     with got.cv:
         n0 = len(got.items)
     time.sleep(0.15)
@@ -358,6 +363,77 @@ def test_streaming_assembles_parts_and_watchdog(demo):
     st = demo.status()["counters"]["agent1"]
     assert st["watchdog"] >= 3 and st["safe_published"] >= 5
     demo.reset()  # disarms the watchdog
+
+
+def _until(got, publish, pred, *, seq, allowed, tries=40):
+    """Publish desired commands (seq, seq+1, ...) until a reply satisfies ``pred``; every
+    other reply must be a fail-safe flagged with one of ``allowed``. Returns (reply, next seq)."""
+    for k in range(tries):
+        publish(seq + k)
+        hit = got.wait_for(lambda r, s=seq + k: r.seq == s)[0]
+        if pred(hit):
+            return hit, seq + k + 1
+        assert hit.status == P.STATUS_FAIL_SAFE and hit.fallback in allowed, hit.raw
+        time.sleep(0.03)
+    raise AssertionError(f"no matching reply after {tries} tries")
+
+
+def test_streaming_checks_every_part_against_its_deadline(logdir, tmp_path):
+    """Other agents' parts and the shared entries must be fresh too (per-part deadlines):
+    a stale part gives the fail-safe with fallback "stale_state" and names the part."""
+    cfg = tmp_path / "parts.toml"
+    cfg.write_text("[agents]\ndeadline = 0.3\npart_deadlines = { agent3 = 30.0 }\n")
+    port = free_port()
+    proc = serve(logdir, port, "--name", "parts", "--filter-kind", "demo", "--config", str(cfg),
+                 "--watchdog-period", "0.05")
+    try:
+        with RTAClient(connect=[ep(port)], service="parts", timeout=2.0) as c:
+            c.wait_ready(READY_TIMEOUT)
+            st = c.status()
+            assert st["part_deadlines"] == {"agent1": 0.3, "agent2": 0.3, "agent3": 30.0, "shared": 0.3}
+            got = Collector()
+            c.subscribe_safe("agent1", got)
+            c.status()
+            sc = SC
+            x = sc.initial_state()
+            x[0] = 9.9
+
+            def pub(seq, u=(1.0, 0.5)):
+                c.publish_desired("agent1", list(u), sc.dt, t=0.0, seq=seq)
+
+            def parts(agents, shared=True):
+                for a in agents:
+                    c.publish_state(a, 0.0, x[sc.agent_slices[a]], shared=x[sc.shared_slice] if shared else None)
+
+            parts(["agent1", "agent2", "agent3"])
+            ok = lambda r: r.status == "ok"  # noqa: E731
+            hit, seq = _until(got, pub, ok, seq=1, allowed=(P.FALLBACK_NO_STATE,))
+            assert hit.u[0] == pytest.approx(0.2)
+            # agent2's part and the shared entries age past their 0.3 s; agent1 keeps its own part
+            # fresh (without the shared entries); agent3's part has a 30 s deadline
+            time.sleep(0.5)
+            parts(["agent1"], shared=False)
+            stale = lambda r: r.fallback == P.FALLBACK_STALE  # noqa: E731
+            hit, seq = _until(got, pub, stale, seq=seq, allowed=(P.FALLBACK_WATCHDOG,))
+            assert hit.status == P.STATUS_FAIL_SAFE and hit.intervening and np.all(hit.u == 0), hit.raw
+            assert hit.raw["stale"] == ["agent2", "shared"], hit.raw
+            # never the desired command on stale parts: keep asking while agent1 stays fresh
+            for _ in range(3):
+                parts(["agent1"], shared=False)
+                hit, seq = _until(got, pub, stale, seq=seq, allowed=(P.FALLBACK_WATCHDOG,))
+            # agent2 fresh again, the shared entries still stale
+            parts(["agent1", "agent2"], shared=False)
+            hit, seq = _until(got, pub, lambda r: stale(r) and r.raw["stale"] == ["shared"], seq=seq,
+                              allowed=(P.FALLBACK_WATCHDOG, P.FALLBACK_STALE))
+            parts(["agent1", "agent2"], shared=True)
+            hit, seq = _until(got, pub, ok, seq=seq, allowed=(P.FALLBACK_WATCHDOG, P.FALLBACK_STALE))
+            assert hit.u[0] == pytest.approx(0.2)
+            counters = c.status()["counters"]["agent1"]
+            assert counters["stale_state"] >= 5
+            c.reset()
+    finally:
+        err = proc.stderr()
+        assert proc.stop() == 0, err
 
 
 # ---------------------------------------------------------------- closed loop

@@ -171,6 +171,28 @@ def test_assembler_and_watchdog():
     assert wd.check(now=100.2) == [] and wd.check(now=101.0) == ["a"] and seen == ["a"]
 
 
+def test_assembler_tracks_every_part_and_per_part_deadlines():
+    from rta_service.service import config as C
+
+    slices = {"a": slice(0, 2), "b": slice(2, 4)}
+    asm = StateAssembler(5, slices, slice(4, 5), ["a"])  # b is not served here, but a uses its part
+    assert asm.parts() == ["a", "b", "shared"]
+    asm.update("a", 0.0, np.array([1.0, 2.0]), np.array([9.0]), now=100.0)
+    asm.update("b", 0.0, np.array([3.0, 4.0]), None, now=100.0)
+    dl = {"a": 0.5, "b": 0.5, "shared": 2.0}
+    assert asm.stale_parts(dl, now=100.4) == []
+    asm.update("a", 1.0, np.array([1.0, 2.0]), None, now=101.0)  # own part fresh, no shared entries
+    assert asm.stale_parts(dl, now=101.2) == ["b"]
+    assert asm.stale_parts(dl, now=102.1) == ["a", "b", "shared"]
+    asm.update("b", 1.0, np.arange(5.0), None, now=102.2)  # a full state refreshes b's part and shared
+    assert asm.stale_parts(dl, now=102.3) == ["a"]  # only the parts that arrived
+    cfg = C.from_dict({"agents": {"deadline": 0.3, "deadlines": {"agent1": 0.1}, "part_deadlines": {"agent2": 1.0, "shared": 2.0}}})
+    assert [cfg.part_deadline(p) for p in ("agent1", "agent2", "agent3", "shared")] == [0.1, 1.0, 0.3, 2.0]
+    with pytest.raises(C.ConfigError) as ei:
+        C.from_dict({"agents": {"part_deadlines": {"agent2": 0}}})
+    assert ei.value.key == "agents.part_deadlines.agent2"
+
+
 def test_fail_safe_commands_are_clipped_to_the_filter_bounds():
     # a user scenario whose fail-safe asks for more thrust than the actuators have
     import numpy as np

@@ -50,6 +50,15 @@ def build_config(args) -> ServiceConfig:
         if not args.deadline > 0:
             raise ConfigError("--deadline", "must be > 0")
         cfg.deadline = args.deadline
+    for item in getattr(args, "part_deadline", None) or []:
+        part, sep, val = item.partition("=")
+        try:
+            secs = float(val)
+        except ValueError:
+            secs = float("nan")
+        if not sep or not part or not secs > 0 or secs == float("inf"):
+            raise ConfigError("--part-deadline", f"must be PART=SECONDS with SECONDS > 0, got {item!r}")
+        cfg.part_deadlines[part] = secs
     if args.mode:
         cfg.zenoh.mode = args.mode
     listen = _endpoints("--listen", args.listen)
@@ -130,6 +139,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--filter-kind", dest="filter_kind", help="filter kind passed to Scenario.make_filter (default explicit_asif)")
     p.add_argument("--agents", help="comma-separated subset of the scenario's agents to serve")
     p.add_argument("--deadline", type=float, help="state deadline in seconds for the streaming watchdog (all agents)")
+    p.add_argument("--part-deadline", dest="part_deadline", action="append", metavar="PART=SECONDS",
+                   help="deadline of one state part (an agent's slice, or 'shared') used by every decision (repeatable)")
     p.add_argument("--watchdog-period", dest="watchdog_period", type=float, help="watchdog check period in seconds")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help=f"Zenoh listen endpoint (repeatable or comma-separated; default {DEFAULT_LISTEN})")

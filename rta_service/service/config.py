@@ -19,8 +19,11 @@ Every key is checked at start-up; an error names the offending key, e.g.
 
     [agents]
     names = ["deputy1", "deputy2"]   # default: all of the scenario's agents
-    deadline = 0.5                   # s, default state deadline (watchdog)
-    deadlines = { deputy1 = 0.2 }    # per agent
+    deadline = 0.5                   # s, default state deadline (watchdog, and every state part)
+    deadlines = { deputy1 = 0.2 }    # per served agent: its own part (watchdog)
+    part_deadlines = { deputy2 = 1.0, shared = 2.0 }   # per state part used by a decision
+                                     # (any scenario agent's part, or "shared"); default: the
+                                     # agent's entry in deadlines, else deadline
 
     [fail_safe]
     kind = "scenario"            # "scenario" (Scenario.fail_safe) or "zero"
@@ -42,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+SHARED_PART = "shared"  # the name of the shared state entries (Scenario.shared_slice) as a part
 
 
 class ConfigError(ValueError):
@@ -70,6 +74,7 @@ class ServiceConfig:
     agents: list[str] | None = None  # None: all of the scenario's
     deadline: float = 0.5
     deadlines: dict[str, float] = field(default_factory=dict)
+    part_deadlines: dict[str, float] = field(default_factory=dict)  # state part -> s (agents, "shared")
     fail_safe: str = "scenario"
     warmup: bool = True
     watchdog_period: float = 0.01
@@ -78,12 +83,18 @@ class ServiceConfig:
     def deadline_for(self, agent: str) -> float:
         return float(self.deadlines.get(agent, self.deadline))
 
+    def part_deadline(self, part: str) -> float:
+        """Deadline of a state part (an agent's slice, or ``"shared"``) when a decision uses it."""
+        if part in self.part_deadlines:
+            return float(self.part_deadlines[part])
+        return float(self.deadlines.get(part, self.deadline))
+
 
 _SECTIONS = {
     "service": {"name", "warmup", "watchdog_period"},
     "scenario": {"name", "factory", "options"},
     "filter": {"kind", "options"},
-    "agents": {"names", "deadline", "deadlines"},
+    "agents": {"names", "deadline", "deadlines", "part_deadlines"},
     "fail_safe": {"kind"},
     "zenoh": {"mode", "listen", "connect", "multicast_scouting", "connect_timeout_ms", "extra"},
 }
@@ -174,6 +185,9 @@ def from_dict(data: dict[str, Any], base: ServiceConfig | None = None) -> Servic
     if "deadlines" in ag:
         for a, v in _table("agents.deadlines", ag["deadlines"]).items():
             cfg.deadlines[a] = _pos(f"agents.deadlines.{a}", v)
+    if "part_deadlines" in ag:
+        for a, v in _table("agents.part_deadlines", ag["part_deadlines"]).items():
+            cfg.part_deadlines[a] = _pos(f"agents.part_deadlines.{a}", v)
     fs = data.get("fail_safe", {})
     if "kind" in fs:
         if fs["kind"] not in ("scenario", "zero"):
@@ -225,6 +239,12 @@ def check_against_scenario(cfg: ServiceConfig, scenario) -> list[str]:
     for a in cfg.deadlines:
         if a not in agents:
             raise ConfigError(f"agents.deadlines.{a}", f"unknown agent {a!r}")
+    if SHARED_PART in known:
+        raise ConfigError("scenario", f"an agent may not be named {SHARED_PART!r} (the shared state part's name)")
+    for a in cfg.part_deadlines:
+        if a not in known and a != SHARED_PART:
+            raise ConfigError(f"agents.part_deadlines.{a}",
+                              f"unknown state part {a!r} (parts: {', '.join(known + [SHARED_PART])})")
     return agents
 
 

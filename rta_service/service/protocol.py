@@ -70,6 +70,7 @@ STATUS_FAIL_SAFE = "fail_safe"
 FALLBACK_WATCHDOG = "watchdog"
 FALLBACK_INTERNAL = "internal_error"
 FALLBACK_NO_STATE = "no_state"
+FALLBACK_STALE = "stale_state"  # streaming: a state part other than the agent's own is past its deadline
 
 REPLY_FIELDS = ("v", "seq", "u", "intervening", "active", "values", "status", "fallback", "latency_us")
 
@@ -346,9 +347,11 @@ def result_to_reply(seq: int, result: Any, latency_us: float) -> dict:
     }
 
 
-def fail_safe_reply(seq: int, u, reason: str, latency_us: float = 0.0) -> dict:
-    """A service-generated fail-safe command (watchdog, internal error, no state)."""
-    return {
+def fail_safe_reply(seq: int, u, reason: str, latency_us: float = 0.0, stale: list[str] | None = None) -> dict:
+    """A service-generated fail-safe command (watchdog, internal error, no state, stale state).
+
+    ``stale`` (streaming): the state parts past their deadline, added as the ``stale`` field."""
+    reply = {
         "v": PROTOCOL_VERSION,
         "seq": int(seq),
         "u": _tolist(u),
@@ -359,6 +362,9 @@ def fail_safe_reply(seq: int, u, reason: str, latency_us: float = 0.0) -> dict:
         "fallback": reason,
         "latency_us": float(latency_us),
     }
+    if stale is not None:
+        reply["stale"] = list(stale)
+    return reply
 
 
 def parse_reply(obj: Any) -> dict:

@@ -62,6 +62,7 @@ class AgentRuntime:
     fallbacks: int = 0
     errors: int = 0
     watchdog: int = 0
+    stale_state: int = 0
     safe_published: int = 0
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=LATENCY_WINDOW))
     error_codes: collections.Counter = field(default_factory=collections.Counter)
@@ -84,6 +85,7 @@ class AgentRuntime:
             "errors": self.errors,
             "error_codes": dict(self.error_codes),
             "watchdog": self.watchdog,
+            "stale_state": self.stale_state,
             "safe_published": self.safe_published,
             "latency_us": latency,
         }
@@ -105,6 +107,8 @@ class RTAServer:
             rta = scenario.make_filter(a, kind=cfg.filter_kind, **cfg.filter_options)
             self.agents[a] = AgentRuntime(a, rta, cfg.deadline_for(a))
         self.assembler = StateAssembler(self.state_dim, dict(scenario.agent_slices), self.shared, self.agent_names)
+        # every part a decision uses (each agent's slice, the shared entries) has its own deadline
+        self.part_deadlines = {part: cfg.part_deadline(part) for part in self.assembler.parts()}
         self.watchdog = Watchdog(self.assembler, {a: r.deadline for a, r in self.agents.items()},
                                  cfg.watchdog_period, self._on_stale)
         self.service_errors = collections.Counter()  # errors not attributable to a served agent
@@ -238,11 +242,20 @@ class RTAServer:
             self.watchdog.arm(agent)
             self._last_desired_seq[agent] = cmd.seq
             x = self.assembler.full_state()
+            now = time.monotonic()
             with rt.lock:
-                if x is None or not self.assembler.is_fresh(agent, rt.deadline):
-                    reason = P.FALLBACK_NO_STATE if x is None else P.FALLBACK_WATCHDOG
+                stale = [] if x is None else self.assembler.stale_parts(self.part_deadlines, now)
+                if x is None or not self.assembler.is_fresh(agent, rt.deadline, now) or stale:
+                    # own part stale: the watchdog's case; another part stale: stale_state
+                    if x is None:
+                        reason = P.FALLBACK_NO_STATE
+                    elif not self.assembler.is_fresh(agent, rt.deadline, now):
+                        reason = P.FALLBACK_WATCHDOG
+                    else:
+                        reason = P.FALLBACK_STALE
+                        rt.stale_state += 1
                     reply = P.fail_safe_reply(cmd.seq, self._fail_safe_u(agent, x if x is not None else self.assembler.latest()), reason,
-                                              (time.perf_counter() - t0) * 1e6)
+                                              (time.perf_counter() - t0) * 1e6, stale=None if x is None else stale)
                     rt.requests += 1
                     rt.fallbacks += 1
                     rt.interventions += 1
@@ -262,7 +275,8 @@ class RTAServer:
     def _on_stale(self, agent: str, age: float):
         rt = self.agents[agent]
         x = self.assembler.latest()
-        reply = P.fail_safe_reply(self._last_desired_seq.get(agent, -1), self._fail_safe_u(agent, x), P.FALLBACK_WATCHDOG)
+        reply = P.fail_safe_reply(self._last_desired_seq.get(agent, -1), self._fail_safe_u(agent, x), P.FALLBACK_WATCHDOG,
+                                  stale=self.assembler.stale_parts(self.part_deadlines))
         with rt.lock:
             rt.watchdog += 1
             rt.fallbacks += 1
@@ -305,6 +319,7 @@ class RTAServer:
             "control_dim": self.control_dim,
             "encodings": list(P.ENCODINGS),
             "deadlines": {a: r.deadline for a, r in self.agents.items()},
+            "part_deadlines": dict(self.part_deadlines),
             "instance": {"pid": os.getpid(), "zid": None if self._session is None else str(self._session.zid())},
             "uptime_s": 0.0 if self._started is None else time.monotonic() - self._started,
             "counters": {a: r.counters() for a, r in self.agents.items()},

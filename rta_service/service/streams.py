@@ -3,9 +3,13 @@
 Each agent publishes its own part of the state (``Scenario.agent_slices``)
 and, optionally, the shared entries (``Scenario.shared_slice``, e.g.
 θ_sun); the :class:`StateAssembler` keeps the latest part of each, stamped
-with the (monotonic) time it arrived. A part is *fresh* while its age is at
-most the agent's deadline. The :class:`Watchdog` thread calls back for every
-armed agent whose own part is stale, every period, until fresh state arrives.
+with the (monotonic) time it arrived. The parts are each agent's slice (named
+by the agent) and the shared entries (``"shared"``, when there are any). A part
+is *fresh* while its age is at most its deadline; a decision uses every part
+(the filter takes the full state), so every part must be fresh
+(:meth:`StateAssembler.stale_parts`). The :class:`Watchdog` thread calls back
+for every armed agent whose own part is stale, every period, until fresh state
+arrives.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ import time
 from typing import Callable, Iterable
 
 import numpy as np
+
+SHARED = "shared"  # the part name of the shared entries
 
 
 class StateAssembler:
@@ -28,6 +34,7 @@ class StateAssembler:
         self._x = np.zeros(state_dim)
         self._have = np.zeros(state_dim, dtype=bool)
         self._arrival: dict[str, float] = {}  # agent -> monotonic arrival time of its own part
+        self._part_arrival: dict[str, float] = {}  # part (agent or SHARED) -> monotonic arrival time
         self._t: dict[str, float] = {}  # agent -> sender time stamp of its own part
         self._lock = threading.Lock()
         n_shared = len(range(*shared.indices(state_dim)))
@@ -51,13 +58,16 @@ class StateAssembler:
                 self._x[sl] = x[sl]
                 self._x[self.shared] = x[self.shared]
                 self._have[self.shared] = True
+                self._part_arrival[SHARED] = now
             else:
                 self._x[sl] = x
             self._have[sl] = True
             if shared is not None:
                 self._x[self.shared] = shared
                 self._have[self.shared] = True
+                self._part_arrival[SHARED] = now
             self._arrival[agent] = now
+            self._part_arrival[agent] = now
             self._t[agent] = t
 
     def full_state(self) -> np.ndarray | None:
@@ -91,6 +101,22 @@ class StateAssembler:
 
     def is_fresh(self, agent: str, deadline: float, now: float | None = None) -> bool:
         return self.age(agent, now) <= deadline
+
+    def parts(self) -> list[str]:
+        """Every part a decision uses: each agent's slice, then ``"shared"`` (if non-empty)."""
+        return list(self._all_slices) + ([SHARED] if self.shared_dim else [])
+
+    def part_age(self, part: str, now: float | None = None) -> float:
+        """Seconds since ``part`` (an agent's slice or ``"shared"``) last arrived (inf if never)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            a = self._part_arrival.get(part)
+        return float("inf") if a is None else now - a
+
+    def stale_parts(self, deadlines: dict[str, float], now: float | None = None) -> list[str]:
+        """The parts older than their deadline (``deadlines[part]``), in :meth:`parts` order."""
+        now = time.monotonic() if now is None else now
+        return [part for part in self.parts() if self.part_age(part, now) > deadlines[part]]
 
 
 class Watchdog:
