@@ -14,7 +14,9 @@ them and the sensitivities from the JAX model along that trajectory.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Protocol, runtime_checkable
+import weakref
+from collections import OrderedDict
+from typing import Any, Callable, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -50,6 +52,94 @@ class Propagator(Protocol):
     def rollout(self, x0, backup, c0, horizon_steps: int, dt, p) -> Trajectory: ...
 
 
+# ------------------------------------------------------------ sizes ---
+def _dim(obj, *names) -> int | None:
+    for name in names:
+        v = getattr(obj, name, None)
+        if isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)):
+            return int(v)
+    return None
+
+
+def propagator_sizes(prop) -> tuple[int | None, int | None]:
+    """``(n, m)``: the state and input sizes a propagator declares (``state_dim``/``input_dim`` or
+    ``n``/``m``, integers only), ``None`` for a size it cannot tell."""
+    return _dim(prop, "state_dim", "n"), _dim(prop, "input_dim", "m")
+
+
+def check_sizes(prop, n: int, m: int, what: str = "propagator") -> None:
+    """Raise ``ValueError`` when ``prop`` declares a state or input size other than ``n`` / ``m``.
+
+    A propagator that cannot tell its sizes passes here; its trajectories
+    are checked when they arrive (a wrongly shaped one is a failed rollout).
+    """
+    pn, pm = propagator_sizes(prop)
+    name = type(prop).__name__
+    if pn is not None and pn != int(n):
+        raise ValueError(f"the {what} ({name}) has {pn} states but the system has {int(n)}: the sizes must match")
+    if pm is not None and pm != int(m):
+        raise ValueError(f"the {what} ({name}) has {pm} inputs but the system has {int(m)}: the sizes must match")
+
+
+# ------------------------------------------------------ backup cache ---
+# One cache of compiled backup code for every host-side propagator (ExternalPropagator and the
+# FMU propagator's engines). It is keyed on the backup object itself, never on id(): weakly where
+# the backup can be weakly referenced (the entry dies with the backup, and the compiled code
+# holds the backup only weakly so that it can die), otherwise strongly in a small LRU with an
+# identity check (a held object's id cannot be recycled; the LRU bounds what is held).
+BACKUP_CACHE_STRONG_LIMIT = 32
+_BACKUP_WEAK: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
+_BACKUP_STRONG: "OrderedDict[int, tuple[Any, dict]]" = OrderedDict()
+
+
+def backup_cache(backup) -> dict:
+    """The per-backup dict of compiled code (keys chosen by the caller)."""
+    try:
+        per = _BACKUP_WEAK.get(backup)
+        if per is None:
+            per = _BACKUP_WEAK[backup] = {}
+        return per
+    except TypeError:  # not weak-referenceable (or unhashable)
+        pass
+    hit = _BACKUP_STRONG.get(id(backup))
+    if hit is None or hit[0] is not backup:
+        hit = _BACKUP_STRONG[id(backup)] = (backup, {})
+        while len(_BACKUP_STRONG) > BACKUP_CACHE_STRONG_LIMIT:
+            _BACKUP_STRONG.popitem(last=False)
+    else:
+        _BACKUP_STRONG.move_to_end(id(backup))
+    return hit[1]
+
+
+def backup_cache_strong_size() -> int:
+    """How many backups the strong (not weak-referenceable) part of the cache holds."""
+    return len(_BACKUP_STRONG)
+
+
+def weak_callable(backup) -> Callable:
+    """``backup`` itself, or a weak proxy to it where it can be weakly referenced.
+
+    Compiled code stored in :func:`backup_cache` must not hold its backup
+    strongly: the cache entry would keep its own key alive.
+    """
+    try:
+        return weakref.proxy(backup)
+    except TypeError:
+        return backup
+
+
+def jitted_backup(backup) -> Callable:
+    """``jax.jit`` of ``backup(x, c, p)``, compiled once per backup object (see :func:`backup_cache`)."""
+    per = backup_cache(backup)
+    fn = per.get("jit")
+    if fn is None:
+        import jax
+
+        call = weak_callable(backup)
+        fn = per["jit"] = jax.jit(lambda x, c, p: call(x, c, p))
+    return fn
+
+
 class RK4Propagator:
     """RK4 with ``substeps`` per step on a control-affine system (zero-order hold on u). Pure JAX."""
 
@@ -64,6 +154,14 @@ class RK4Propagator:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         self.system = system
         self.substeps = int(substeps)
+
+    @property
+    def n(self) -> int:
+        return self.system.n
+
+    @property
+    def m(self) -> int:
+        return self.system.m
 
     def step(self, x, u, dt, p=None):
         from rta_service.system import rk4_step
@@ -88,6 +186,14 @@ class ExactLinearPropagator:
             raise TypeError("ExactLinearPropagator needs a LinearSystem")
         self.system = system
 
+    @property
+    def n(self) -> int:
+        return self.system.n
+
+    @property
+    def m(self) -> int:
+        return self.system.m
+
     def step(self, x, u, dt, p=None):
         return self.system.step(x, u, dt, p)
 
@@ -99,37 +205,45 @@ class ExternalPropagator:
     """Base for host-side simulators (not JAX): implement ``step`` on numpy arrays.
 
     ``rollout`` calls the (JAX) backup controller through one cached jitted
-    function per controller and keeps everything else in numpy. A simulator
-    error during a rollout gives ``Trajectory(ok=False)`` with NaN after the
+    function per controller (the shared :func:`jitted_backup` cache) and
+    keeps everything else in numpy. Nothing the simulator returns is taken
+    on its word: a simulator error, a state of the wrong shape or with
+    NaN/inf, a non-finite start or a non-finite (or, with ``m`` given, wrongly
+    sized) backup command gives ``Trajectory(ok=False)`` with NaN after the
     failure point rather than an exception, so a filter can fall back to its
     JAX model for that call.
+
+    ``n`` / ``m``: the simulator's state and input sizes, where known; the
+    implicit filters check them against their system at build, and
+    ``rollout`` refuses an ``x0`` of another size. Without them the sizes
+    are checked on the first rollout (a wrongly shaped result is a failed
+    rollout).
     """
 
     is_jax = False
 
-    def __init__(self, u_min=None, u_max=None):
+    def __init__(self, u_min=None, u_max=None, *, n: int | None = None, m: int | None = None):
         self._lo = None if u_min is None else np.asarray(u_min, dtype=np.float64)
         self._hi = None if u_max is None else np.asarray(u_max, dtype=np.float64)
-        self._jitted: dict[int, Any] = {}
+        self.n = None if n is None else int(n)
+        self.m = None if m is None else int(m)
         self.last_error: BaseException | None = None
 
     def step(self, x, u, dt, p):  # pragma: no cover - interface
         raise NotImplementedError
 
     def _backup_fn(self, backup):
-        import jax
-
-        fn = self._jitted.get(id(backup))
-        if fn is None:
-            fn = jax.jit(lambda x, c, p: backup(x, c, p))
-            self._jitted[id(backup)] = fn
-        return fn
+        return jitted_backup(backup)
 
     def rollout(self, x0, backup, c0, horizon_steps: int, dt, p) -> Trajectory:
         import jax
 
         fn = self._backup_fn(backup)
         x = np.asarray(x0, dtype=np.float64)
+        n_known = getattr(self, "n", None)
+        if x.ndim != 1 or (n_known is not None and x.shape != (n_known,)):
+            raise ValueError(f"x0 must have shape ({n_known if n_known is not None else 'n'},), got {x.shape}")
+        m_known = getattr(self, "m", None)
         n = x.shape[0]
         xs = np.full((horizon_steps + 1, n), np.nan)
         xs[0] = x
@@ -137,6 +251,12 @@ class ExternalPropagator:
         c = c0
         ok = True
         self.last_error = None
+        if not np.all(np.isfinite(x)):
+            self.last_error = FloatingPointError(f"rollout started from a non-finite state {x!r}")
+            ok = False
+            us = [np.full(m_known or 0, np.nan)] * horizon_steps
+            cs = [c0] * (horizon_steps + 1)
+            horizon_steps = 0
         for j in range(horizon_steps):
             u_j, c = fn(x, c, p)
             u = np.asarray(u_j, dtype=np.float64)
@@ -145,6 +265,9 @@ class ExternalPropagator:
             if self._hi is not None:
                 u = np.minimum(u, self._hi)
             try:
+                if (m_known is not None and u.shape != (m_known,)) or not np.all(np.isfinite(u)):
+                    raise FloatingPointError(f"the backup command {u!r} at step {j} is not a finite vector"
+                                             + (f" of {m_known} inputs" if m_known is not None else ""))
                 x = np.asarray(self.step(x, u, dt, p), dtype=np.float64)
                 if x.shape != (n,) or not np.all(np.isfinite(x)):
                     raise FloatingPointError(f"simulator returned {x!r} at step {j}")
@@ -164,8 +287,8 @@ class ExternalPropagator:
 class CallbackPropagator(ExternalPropagator):
     """An external propagator from a host function ``step_fn(x, u, dt) -> x_next`` (numpy)."""
 
-    def __init__(self, step_fn, u_min=None, u_max=None):
-        super().__init__(u_min, u_max)
+    def __init__(self, step_fn, u_min=None, u_max=None, *, n: int | None = None, m: int | None = None):
+        super().__init__(u_min, u_max, n=n, m=m)
         self._fn = step_fn
 
     def step(self, x, u, dt, p=None):

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rta_service.fmu import CWH_INPUTS, CWH_STATE, FMUError, FMUPlant, build_fmu
+from rta_service.fmu import CWH_INPUTS, CWH_STATE, FMUError, FMUNonFiniteError, FMUPlant, build_fmu
 
 
 class FMUScenarioPlant:
@@ -65,6 +65,8 @@ class FMUScenarioPlant:
 
     def reset(self, x0=None) -> np.ndarray:
         x0 = np.asarray(self.scenario.initial_state() if x0 is None else x0, np.float64)
+        if x0.shape != (self.n,) or not np.isfinite(x0).all():
+            raise FMUNonFiniteError(f"reset to a non-finite state (or not of shape ({self.n},)): {x0.tolist()}")
         for p, s in zip(self.plants, self.slices):
             p.reset(x0[s])
         self.x, self.t = x0.copy(), 0.0
@@ -72,11 +74,20 @@ class FMUScenarioPlant:
         return self.x.copy()
 
     def step(self, u_all: dict, dt: float) -> np.ndarray:
-        """Advance every FMU by ``dt`` under its agent's command; returns the new full state."""
+        """Advance every FMU by ``dt`` under its agent's command; returns the new full state.
+
+        A step that is not finite (an FMU that reports OK with NaN/inf, or a
+        non-finite shared part) raises :class:`~rta_service.fmu.FMUNonFiniteError`
+        and leaves ``x`` / ``t`` at the last finite state.
+        """
         model = self.scenario.plant_step(self.x, u_all, dt)
-        x = model.copy()  # the shared part: the model's exact drift (it has no inputs)
+        x = np.array(model, np.float64)  # the shared part: the model's exact drift (it has no inputs)
         for a, p, s in zip(self.agents, self.plants, self.slices):
             x[s] = p.advance(np.asarray(u_all[a], np.float64), dt)
+        if x.shape != (self.n,) or not np.isfinite(x).all():
+            bad = np.flatnonzero(~np.isfinite(x)).tolist() if x.shape == (self.n,) else f"shape {x.shape}"
+            raise FMUNonFiniteError(f"plant step at t={self.t}: non-finite state (indices {bad}); "
+                                    "the plant stays at its last finite state")
         self.prediction_error.append(np.abs(x - model))
         self.x, self.t = x, self.t + float(dt)
         return x.copy()

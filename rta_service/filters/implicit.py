@@ -42,7 +42,7 @@ from rta_service.filters.base import (
 )
 from rta_service.filters.safety_qp import SlackLayout, solve_safety_qp
 from rta_service.filters.simplex import switch_decision
-from rta_service.propagators import Trajectory
+from rta_service.propagators import Trajectory, check_sizes
 
 
 def trajectory_sensitivities(step, backup, system, xs, cs, dt, p):
@@ -97,6 +97,33 @@ def _clipped(backup: BackupController, system) -> BackupController:
     return BackupController(fn, backup.init, backup.name)
 
 
+def _checked_external(traj: Trajectory, c_ref, H: int, n: int):
+    """``(xs, cs)`` of an external rollout that said ``ok``, or an exception saying why it is not one.
+
+    ``xs`` must be ``(H+1, n)`` and finite; ``cs`` must have the structure of
+    the filter's backup state, each leaf stacked to ``H+1`` and finite.
+    """
+    xs = np.asarray(traj.xs, dtype=np.float64)
+    if xs.shape != (H + 1, n):
+        raise ValueError(f"the propagator returned states of shape {xs.shape}, expected ({H + 1}, {n}) "
+                         f"({H} steps of a {n}-state system)")
+    if not np.isfinite(xs).all():
+        j = int(np.flatnonzero(~np.isfinite(xs).all(axis=1))[0])
+        raise FloatingPointError(f"the propagator said ok but returned a non-finite state at trajectory point {j}")
+    ref_leaves, ref_def = jax.tree_util.tree_flatten(c_ref)
+    leaves, tdef = jax.tree_util.tree_flatten(traj.cs)
+    if tdef != ref_def:
+        raise ValueError(f"the propagator returned backup states of structure {tdef}, expected {ref_def}")
+    for a, r in zip(leaves, ref_leaves):
+        a = np.asarray(a)
+        want = (H + 1,) + np.shape(r)
+        if a.shape != want:
+            raise ValueError(f"the propagator returned backup states of shape {a.shape}, expected {want}")
+        if np.issubdtype(a.dtype, np.inexact) and not np.isfinite(a).all():
+            raise FloatingPointError("the propagator said ok but returned non-finite backup states")
+    return xs, traj.cs
+
+
 def select_points(H: int, window: int, keep_min: int) -> tuple[int, int, int]:
     """Row reduction sizes ``(first, k, total)``: the first ``first`` points, ``k`` minima, the final point."""
     if H + 1 <= window + keep_min + 1:
@@ -139,6 +166,11 @@ class _Implicit(RTAFilter):
         self.model = system if model is None else model
         if not getattr(self.model, "is_jax", False):
             raise ValueError("the sensitivity model must be a JAX propagator (is_jax = True)")
+        # A propagator (an FMU, a simulator) of other state or input sizes would be read as this
+        # system's trajectory: refuse it here where it says its sizes, at its first rollout otherwise.
+        check_sizes(self.propagator, system.n, system.m, "propagator")
+        check_sizes(self.model, system.n, system.m, "sensitivity model")
+        self.last_propagator_error: BaseException | None = None
         self.backup_set = backup_set
         self.fail_safe = default_fail_safe(system) if fail_safe is None else np.broadcast_to(
             np.asarray(fail_safe, dtype=np.float64), (system.m,)
@@ -188,7 +220,8 @@ class _Implicit(RTAFilter):
             x0 = self._host_start(x, u_try, dt, p)
             traj = self.propagator.rollout(x0, self._host_backup, state.c, self.backup_window, self._bdt(dt), p)
             ok = bool(traj.ok)
-            xs, cs = traj.xs, traj.cs
+            if ok:  # its word is not enough: shapes and finiteness, checked here
+                xs, cs = _checked_external(traj, state.c, self.backup_window, self.system.n)
         except Exception as exc:  # noqa: BLE001 - an external simulator may fail in any way
             self.last_propagator_error = exc
             ok = False
@@ -267,16 +300,21 @@ class ImplicitSimplex(_Implicit):
         u_try = self.system.clip(u_in)
         xs, _, source = self._trajectory(state, x_in, u_try, dt, p, ext)
         vals = jnp.stack([jax.vmap(lambda z, c=c: c.value(z, p))(xs) for c in self.constraints])  # (nc, H+1)
-        worst = jnp.where(jnp.isfinite(vals), vals, -jnp.inf)
+        fin = jnp.isfinite(vals)
+        worst = jnp.where(fin, vals, -jnp.inf)  # a non-finite value counts as violated (and latches) ...
         violated = state.enabled & jnp.any(worst < 0, axis=1)
         points = jnp.argmin(worst, axis=1).astype(jnp.int32)
+        # ... and makes the decision unverifiable: so does a non-finite trajectory state.
+        nonfinite = ~jnp.all(fin | ~state.enabled[:, None]) | ~jnp.all(jnp.isfinite(xs))
         if self.backup_set is not None:
             hb = self.backup_set.value(xs[-1], p)
             violated = jnp.concatenate([violated, ~(hb >= 0)[None]])
             points = jnp.concatenate([points, jnp.array([self.backup_window], jnp.int32)])
+            nonfinite = nonfinite | ~jnp.isfinite(hb)
         u, c_next, latch, mode, status = switch_decision(
             self.system, state, self.backup, jnp.any(violated), u_try, x_in, p, self.latch_steps
         )
+        status = jnp.where(nonfinite, S.NONFINITE, status)
         status = jnp.where(finite, status, S.INVALID_INPUT)
         state = state._replace(c=c_next, latch=latch)
         xr = jnp.asarray(x, jnp.float64)
@@ -383,7 +421,7 @@ class ImplicitASIF(_Implicit):
         xs, cs, source = self._trajectory(state, x_in, u_try, dt, p, ext)
         Ss = trajectory_sensitivities(self.model.step, self.backup, self.system, xs, cs, self._bdt(dt), p)
         f_eff, g_eff = self._dynamics_terms(x_in, u_try, dt, p)
-        A_rows, b_rows, pts = [], [], []
+        A_rows, b_rows, h_rows, en_rows, pts, all_vals = [], [], [], [], [], []
         for k, c in enumerate(self.constraints):
             vals = jax.vmap(lambda z, c=c: c.value(z, p))(xs)
             idx = self._point_indices(vals)
@@ -391,7 +429,10 @@ class ImplicitASIF(_Implicit):
             dS = jnp.einsum("pn,pnk->pk", grads, Ss[idx])  # ∇φ(φj) Sj
             v = vals[idx]
             A_rows.append(dS @ g_eff)
-            b_rows.append(jnp.where(state.enabled[k], -(dS @ f_eff + c.strengthen(v)), -jnp.inf))
+            b_rows.append(-(dS @ f_eff + c.strengthen(v)))  # disabled rows: b = -inf below
+            h_rows.append(v)
+            en_rows.append(jnp.broadcast_to(state.enabled[k], v.shape))
+            all_vals.append(vals)
             pts.append(idx.astype(jnp.int32))
         if self.backup_set is not None:
             bs = self.backup_set
@@ -399,23 +440,47 @@ class ImplicitASIF(_Implicit):
             dS = gb @ Ss[-1]
             A_rows.append((dS @ g_eff)[None])
             b_rows.append(-(dS @ f_eff + bs.strengthen(vb))[None])
+            h_rows.append(vb[None])
+            en_rows.append(jnp.ones(1, bool))
             pts.append(jnp.array([self.backup_window], jnp.int32))
+        n_traj = sum(int(h.shape[0]) for h in h_rows)
         for r in self.rows:
             a, b = r.row(x_in, p)
             A_rows.append(a[None])
             b_rows.append(b[None])
+            en_rows.append((b != -jnp.inf)[None])  # a direct row with b = -inf is switched off
             pts.append(jnp.array([-1], jnp.int32))
         A = jnp.concatenate(A_rows)
         b = jnp.concatenate(b_rows)
+        h_pts = jnp.concatenate(h_rows)
+        enabled = jnp.concatenate(en_rows)
+        # Fail closed: an enabled row with a non-finite entry, a non-finite value of an enabled
+        # constraint anywhere along the trajectory, or a non-finite trajectory state or sensitivity
+        # makes the decision unverifiable (NONFINITE).
+        row_finite = jnp.isfinite(b + small.sum_(A * 0.0))  # NaN as soon as any entry is not finite
+        nonfinite = (
+            small.any_(enabled & ~row_finite)
+            | ~jnp.all(jnp.isfinite(jnp.stack(all_vals)) | ~state.enabled[:, None])
+            | ~jnp.all(jnp.isfinite(xs))
+            | ~jnp.all(jnp.isfinite(Ss))
+        )
         # A trajectory row the control cannot act on (e.g. a position constraint at
         # j = 0, relative degree 2) is not a condition on u: enforcing it would only
-        # make the QP infeasible. Invariance is carried by the later points.
-        n_traj = A.shape[0] - len(self.rows)
+        # make the QP infeasible. Invariance is carried by the later points. It may be
+        # dropped only where the constraint holds (h(φj) ≥ 0): a violated point the
+        # control cannot act on makes the decision INFEASIBLE.
+        traj = np.arange(A.shape[0]) < n_traj
         authority = jnp.linalg.norm(A, axis=1) > 1e-9 * (1.0 + jnp.abs(b))
-        drop = (jnp.arange(A.shape[0]) < n_traj) & ~authority
+        no_authority = traj & ~authority
+        h_all = jnp.concatenate([h_pts, jnp.zeros(A.shape[0] - n_traj)])
+        infeasible = small.any_(no_authority & enabled & row_finite & ~(h_all >= 0))
+        drop = no_authority | ~enabled | ~row_finite
         b = jnp.where(drop, -jnp.inf, b)
+        A = jnp.where(jnp.isfinite(A), A, 0.0)  # the answer is discarded then; keep the QP's data clean
         qp = solve_safety_qp(self.system, u_in, A, b, self._layout, self.backend, self.qp_options)
-        status = jnp.where(finite, qp.status, S.INVALID_INPUT)
+        status = jnp.where(infeasible, S.INFEASIBLE, qp.status)
+        status = jnp.where(nonfinite, S.NONFINITE, status)
+        status = jnp.where(finite, status, S.INVALID_INPUT)
         xr = jnp.asarray(x, jnp.float64)
         d = decide(self.system, jnp.asarray(u_des, jnp.float64), qp.u, status, MODE_QP, self.backup, self.fail_safe, xr, state.c, p, defer=defer)
         h, phi = constraint_values_at(self.constraints, x_in, p)

@@ -17,6 +17,7 @@ from .errors import (
     FMUError,
     FMUFormatError,
     FMUKindError,
+    FMUNonFiniteError,
     FMUNotFoundError,
     FMUPlatformError,
     FMUVariableError,
@@ -54,5 +55,6 @@ __all__ = [
     "FMUPlatformError",
     "FMUVariableError",
     "FMUCallError",
+    "FMUNonFiniteError",
     "FMUBuildError",
 ]

@@ -48,5 +48,19 @@ class FMUCallError(FMUError):
         self.status = status
 
 
+class FMUNonFiniteError(FMUCallError):
+    """An FMI call reported success but what it returned (or was given) is not finite: NaN/inf states.
+
+    Fail closed: such a step is a failed call all the same (a rollout with
+    one is ``ok=False``, a plant step raises). ``status`` is the FMI status
+    the FMU claimed (0, OK).
+    """
+
+    def __init__(self, detail: str, function: str = ""):
+        FMUError.__init__(self, detail)
+        self.function = function
+        self.status = 0
+
+
 class FMUBuildError(FMUError):
     """Compiling a source FMU failed."""

@@ -87,7 +87,6 @@ import os
 import pathlib
 import shutil
 import tempfile
-import weakref
 import zipfile
 from collections import deque
 from collections.abc import Mapping
@@ -97,7 +96,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 import rta_service._x64  # noqa: F401
-from rta_service.propagators import Trajectory
+from rta_service.propagators import Trajectory, backup_cache, jitted_backup, weak_callable
 
 from . import xla_rollout as _xla
 from .bindings import BINDINGS, OK_MAX, log_tail as _tail
@@ -106,6 +105,7 @@ from .errors import (
     FMUError,
     FMUFormatError,
     FMUKindError,
+    FMUNonFiniteError,
     FMUNotFoundError,
     FMUPlatformError,
     FMUVariableError,
@@ -119,32 +119,28 @@ _c_uint_p = ctypes.POINTER(ctypes.c_uint)
 
 
 # --------------------------------------------------------------- backups ---
-_JIT_CACHE: "weakref.WeakKeyDictionary[Any, Callable]" = weakref.WeakKeyDictionary()
-_JIT_CACHE_STRONG: dict[int, tuple[Any, Callable]] = {}
+# Compiled backup code lives in the one cache shared with every host-side propagator
+# (rta_service.propagators.backup_cache / jitted_backup): keyed on the backup object, weakly
+# where it can be, and the compiled code holds the backup through a weak proxy only.
 
 
-def jitted_backup(backup) -> Callable:
-    """``jax.jit`` of ``backup(x, c, p)``, compiled once per backup object."""
-    try:
-        return _JIT_CACHE[backup]
-    except KeyError:
-        pass
-    except TypeError:  # not weak-referenceable
-        hit = _JIT_CACHE_STRONG.get(id(backup))
-        if hit is not None and hit[0] is backup:
-            return hit[1]
-    import jax
-
-    fn = jax.jit(lambda x, c, p: backup(x, c, p))
-    try:
-        _JIT_CACHE[backup] = fn
-    except TypeError:
-        _JIT_CACHE_STRONG[id(backup)] = (backup, fn)
-    return fn
+def _finite(a: np.ndarray) -> bool:
+    """Whether every entry is finite: a Python sum for short vectors (finite only if every entry
+    is; exact test when it is not, so huge finite values that overflow it still pass)."""
+    if a.size > 96:
+        return bool(np.isfinite(a).all())
+    return math.isfinite(sum(a.tolist())) or bool(np.isfinite(a).all())
 
 
-_STEPPER_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
-_STEPPER_CACHE_STRONG: dict[int, tuple[Any, dict]] = {}
+def _first_nonfinite(xs: np.ndarray, us: np.ndarray, steps: int) -> int | None:
+    """The first trajectory row not to be trusted among the first ``steps`` steps: a non-finite state
+    ``xs[j]`` (j >= 1) or the state after a non-finite command ``us[j-1]``; ``None`` when all are finite."""
+    if steps <= 0:
+        return None
+    bad_x = ~np.isfinite(xs[1 : steps + 1]).all(axis=1)
+    bad_u = ~np.isfinite(us[:steps]).all(axis=1) if us.shape[1] else np.zeros(steps, bool)
+    bad = np.flatnonzero(bad_x | bad_u)
+    return None if bad.size == 0 else int(bad[0]) + 1
 
 
 def _rollout_stepper(backup, stateless: bool, lo: np.ndarray | None, hi: np.ndarray | None) -> Callable:
@@ -162,8 +158,10 @@ def _rollout_stepper(backup, stateless: bool, lo: np.ndarray | None, hi: np.ndar
         import jax
         import jax.numpy as jnp
 
+        call = weak_callable(backup)  # the cache entry must not keep its own key alive
+
         def core(x, c, p):
-            u, c2 = backup(x, c, p)
+            u, c2 = call(x, c, p)
             if clip:
                 u = jnp.minimum(jnp.maximum(u, lo), hi)
             return u if stateless else (u, c2)
@@ -173,14 +171,8 @@ def _rollout_stepper(backup, stateless: bool, lo: np.ndarray | None, hi: np.ndar
 
 
 def _stepper_cache(backup) -> dict:
-    """The per-backup cache of compiled rollout code (weak on the backup where it can be)."""
-    try:
-        return _STEPPER_CACHE.setdefault(backup, {})
-    except TypeError:  # not weak-referenceable
-        hit = _STEPPER_CACHE_STRONG.get(id(backup))
-        if hit is None or hit[0] is not backup:
-            hit = _STEPPER_CACHE_STRONG[id(backup)] = (backup, {})
-        return hit[1]
+    """The per-backup cache of compiled rollout code (the shared backup cache)."""
+    return backup_cache(backup)
 
 
 def _xla_program(backup, stateless: bool, lo, hi, H: int, n: int, m: int) -> Callable:
@@ -189,7 +181,7 @@ def _xla_program(backup, stateless: bool, lo, hi, H: int, n: int, m: int) -> Cal
     key = ("xla", bool(stateless), None if lo is None else (lo.tobytes(), hi.tobytes()), int(H), int(n), int(m))
     fn = per.get(key)
     if fn is None:
-        fn = per[key] = _xla.make_program(backup, stateless, lo, hi, H, n, m)
+        fn = per[key] = _xla.make_program(weak_callable(backup), stateless, lo, hi, H, n, m)
     return fn
 
 
@@ -668,35 +660,64 @@ class FMUPropagator:
         xs[0] = x0
         cs = [c0]
 
+        bad: dict[str, int] = {}
+
         def loop(t, nsub, h):
             comp, f_set, f_get, f_step = self._comp, self._f_set, self._f_get, self._f_step
             vr_u, vr_x, pu, px, bu, bx = self._vr_u, self._vr_x, self._pu, self._px, self._bu, self._bx
             m, n = self.m, self.n
             c = c0
             x = x0
-            for k in range(H):
-                u, c = control(k, x, c)
-                bu[:] = u
-                us[k] = bu
-                cs.append(c)
-                st = f_set(comp, vr_u, m, pu)
-                if st > _OK_MAX:
-                    raise FMUCallError(self._api.SET, st, self._log_tail())
-                for _ in range(nsub):
-                    st = f_step(comp, t, h, 0)
+            k = 0
+            try:
+                for k in range(H):
+                    u, c = control(k, x, c)
+                    bu[:] = u
+                    us[k] = bu
+                    cs.append(c)
+                    st = f_set(comp, vr_u, m, pu)
                     if st > _OK_MAX:
-                        raise FMUCallError(self._api.STEP, st, self._log_tail())
-                    t += h
-                st = f_get(comp, vr_x, n, px)
-                if st > _OK_MAX:
-                    raise FMUCallError(self._api.GET, st, self._log_tail())
-                xs[k + 1] = bx
-                x = xs[k + 1]
+                        raise FMUCallError(self._api.SET, st, self._log_tail())
+                    for _ in range(nsub):
+                        st = f_step(comp, t, h, 0)
+                        if st > _OK_MAX:
+                            raise FMUCallError(self._api.STEP, st, self._log_tail())
+                        t += h
+                    st = f_get(comp, vr_x, n, px)
+                    if st > _OK_MAX:
+                        raise FMUCallError(self._api.GET, st, self._log_tail())
+                    xs[k + 1] = bx
+                    x = xs[k + 1]
+            except FMUCallError:  # a non-finite state or command before the failing call is the first failure
+                self._raise_nonfinite(xs, us, k, bad)
+                raise
+            self._raise_nonfinite(xs, us, H, bad)
 
         ok = self._session(x0, dt, p, loop)
+        if "row" in bad:
+            j = bad["row"]
+            xs[j:] = np.nan
+            us[j:] = np.nan
+            del cs[j + 1 :]
         while len(cs) < H + 1:
             cs.append(cs[-1])
         return xs, cs, us, ok
+
+    def _raise_nonfinite(self, xs, us, steps: int, bad: dict) -> None:
+        """Raise :class:`FMUNonFiniteError` when a state (or a command) of the first ``steps`` steps of a
+        rollout is not finite: the FMU said OK, but what it returned is not a trajectory. Records the
+        first untrusted row in ``bad["row"]``."""
+        j = _first_nonfinite(xs, us, steps)
+        if j is None:
+            return
+        bad["row"] = j
+        if us.shape[1] and not np.isfinite(us[j - 1]).all():
+            raise FMUNonFiniteError(
+                f"non-finite backup command {us[j - 1].tolist()} at step {j - 1} accepted with an OK status; "
+                "the state after it is not trusted", self._api.SET)
+        vals = ", ".join(f"{nm}={v!r}" for nm, v in zip(self.state_names, xs[j].tolist()))
+        raise FMUNonFiniteError(f"{self._api.GET} returned a non-finite state with an OK status at step {j - 1} "
+                                f"({vals})", self._api.GET)
 
     def _rollout_xla(self, x0, backup, c0, H: int, dt, p, pd, stateless: bool, lo, hi) -> Trajectory:
         """The XLA engine: the whole per-step loop as one jitted ``lax.scan`` (see :mod:`.xla_rollout`)."""
@@ -718,12 +739,19 @@ class FMUPropagator:
             res = prog(x0, c0, pd, np.array([t, t]), np.float64(h), ptrs, cfg, self._vr_u_np, self._vr_x_np)
             st = _xla.status_vector(res[4])
             out["res"] = res
+            steps = H
             if st[0]:
                 if st[3]:  # FMI 3: terminateSimulation / early return, logged as the Python adapter does
                     self._log.append((2, api.stop_message(st[3] == 1, float(np.asarray(res[3])[1]))))
+                # The handler's clock stopped at the failing call: steps before it completed.
+                done = int(round((float(np.asarray(res[3])[0]) - t) / h)) if h > 0 else 0
+                steps = max(0, min(H, done // max(1, nsub) - (1 if int(st[1]) == 3 else 0)))
+            self._raise_nonfinite(np.asarray(res[0]), np.asarray(res[1]), steps, bad)
+            if st[0]:
                 fn = {1: api.SET, 2: api.STEP, 3: api.GET}[int(st[1])]
                 raise FMUCallError(fn, int(st[2]), self._log_tail())
 
+        bad: dict[str, int] = {}
         ok = self._session(x0, dt, p, loop)
         res = out.get("res")
         if res is None:  # placing x0 failed: nothing was stepped
@@ -738,14 +766,30 @@ class FMUPropagator:
                 import jax
 
                 cs = jax.tree_util.tree_map(np.array, cs)
+            if "row" in bad:  # as the Python loop leaves it: nothing trusted from the first bad row on
+                j = bad["row"]
+                xs[j:] = np.nan
+                us[j:] = np.nan
+                if not stateless:
+                    def hold(a, j=j):
+                        a[j + 1 :] = a[j]
+                        return a
+
+                    cs = jax.tree_util.tree_map(hold, cs)
         return Trajectory(xs=xs, cs=cs, us=us, ok=bool(ok))
 
     def step(self, x, u, dt, p=None) -> np.ndarray:
         """The state after holding ``u`` for ``dt`` from ``x`` (numpy).
 
-        Leaves the live FMU state untouched in rewind mode. On an FMU failure
-        returns a NaN vector and sets ``last_ok = False`` / ``last_error``.
+        Leaves the live FMU state untouched in rewind mode. On an FMU failure,
+        a non-finite ``x``, or a non-finite result (or one after a non-finite
+        ``u``) reported as OK, returns a NaN vector and sets
+        ``last_ok = False`` / ``last_error``.
         """
+        x = np.asarray(x, dtype=np.float64).reshape(self.n)
+        if not _finite(x):
+            self.last_ok, self.last_error = False, f"step from a non-finite state {x.tolist()}"
+            return np.full(self.n, np.nan)
         if self.mode == "rewind" and self.state_setting == "live" and not self._p_overrides(p) and not self._closed:
             return self._step_fast(x, u, float(dt))
         u = np.asarray(u, dtype=np.float64)
@@ -795,6 +839,12 @@ class FMUPropagator:
         if err is not None:
             self.last_ok, self.last_error = False, str(FMUCallError(err[0], err[1], self._log_tail()))
             return np.full(self.n, np.nan)
+        if not (_finite(out) and _finite(self._bu)):  # the FMU said OK: check what it said
+            self.last_ok = False
+            self.last_error = (f"{self._api.GET} returned a non-finite state with an OK status ({out.tolist()})"
+                               if not _finite(out) else
+                               f"non-finite command {self._bu.tolist()} accepted with an OK status; the state after it is not trusted")
+            return np.full(self.n, np.nan)
         self.last_ok, self.last_error = True, None
         return out
 
@@ -818,6 +868,12 @@ class FMUPropagator:
             c0 = backup.initial_state()
         import jax
 
+        x0 = np.asarray(x0, dtype=np.float64).reshape(self.n)
+        if not _finite(x0):  # nothing to place: a failed rollout, without touching the FMU
+            self.last_ok, self.last_error = False, f"rollout from a non-finite state {x0.tolist()}"
+            xs = np.full((H + 1, self.n), np.nan)
+            xs[0] = x0
+            return Trajectory(xs=xs, cs=_stack_trees([c0] * (H + 1)), us=np.full((H, self.m), np.nan), ok=False)
         pd = _to_device_tree(p)
         stateless = not jax.tree_util.tree_leaves(c0)
         lo = hi = None
@@ -856,7 +912,14 @@ class FMUPropagator:
         return self._t
 
     def advance(self, u, dt) -> np.ndarray:
-        """Hold ``u`` for ``dt`` on the live state; returns the new state. Raises FMUCallError."""
+        """Hold ``u`` for ``dt`` on the live state; returns the new state. Raises FMUCallError.
+
+        A step the FMU reports as OK but whose state is not finite (or that
+        it took under a non-finite ``u``) raises :class:`FMUNonFiniteError`
+        (an ``FMUCallError``): it is an error, not a state. The plant then
+        keeps its last finite state and time (``x``, ``time``) and re-seeds
+        the FMU there on the next ``advance``.
+        """
         self._ensure_open()
         if self._live_dirty:
             self._reseed_live()
@@ -869,8 +932,14 @@ class FMUPropagator:
             if st > _OK_MAX:
                 raise FMUCallError(self._api.STEP, st, self._log_tail())
             t += h
+        x = self._read_state()
+        if not (_finite(x) and _finite(self._bu)):
+            what = f"a non-finite state {x.tolist()}" if not _finite(x) else f"a non-finite command {self._bu.tolist()}"
+            self._live_dirty = True  # the next advance re-seeds the FMU at the last finite state
+            raise FMUNonFiniteError(f"plant step at t={self._t}: the FMU reported OK with {what}; "
+                                    f"the plant stays at its last finite state", self._api.GET)
         self._t = self._t + float(dt)
-        self._x_live = self._read_state()
+        self._x_live = x
         return self._x_live.copy()
 
     def _reseed_live(self):
@@ -887,10 +956,17 @@ class FMUPropagator:
         """Re-initialise the live FMU (time ``start_time``) at ``x0`` (default: the initial ``x0``)."""
         self._ensure_open()
         x = self._x_init if x0 is None else np.asarray(x0, dtype=np.float64).reshape(self.n)
+        if x is not None and not _finite(x):
+            raise FMUNonFiniteError(f"reset to a non-finite state {x.tolist()}", self._api.SET)
         self._reinit(x, None)
+        x_live = self._read_state()
+        if not _finite(x_live):
+            self._live_dirty = True  # the next advance re-seeds at the last finite state
+            raise FMUNonFiniteError(f"{self._api.GET} returned a non-finite state {x_live.tolist()} after reset "
+                                    "with an OK status", self._api.GET)
         self._t = self.start_time
         self._live_dirty = False
-        self._x_live = self._read_state()
+        self._x_live = x_live
         return self._x_live.copy()
 
     def read_outputs(self) -> dict[str, float]:
