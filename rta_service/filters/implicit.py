@@ -42,6 +42,7 @@ from rta_service.filters.base import (
 )
 from rta_service.filters.safety_qp import SlackLayout, solve_safety_qp
 from rta_service.filters.simplex import switch_decision
+from rta_service.system import traced_dt
 from rta_service.propagators import Trajectory, check_sizes
 
 
@@ -456,13 +457,15 @@ class ImplicitASIF(_Implicit):
         enabled = jnp.concatenate(en_rows)
         # Fail closed: an enabled row with a non-finite entry, a non-finite value of an enabled
         # constraint anywhere along the trajectory, or a non-finite trajectory state or sensitivity
-        # makes the decision unverifiable (NONFINITE).
+        # makes the decision unverifiable (NONFINITE). Sensitivities are a chain of products
+        # S[j+1] = J[j] S[j]: a NaN/inf in any S[j] or J[j] reaches every entry of S[H], so S[H]
+        # alone stands for all of them.
         row_finite = jnp.isfinite(b + small.sum_(A * 0.0))  # NaN as soon as any entry is not finite
         nonfinite = (
             small.any_(enabled & ~row_finite)
             | ~jnp.all(jnp.isfinite(jnp.stack(all_vals)) | ~state.enabled[:, None])
             | ~jnp.all(jnp.isfinite(xs))
-            | ~jnp.all(jnp.isfinite(Ss))
+            | ~small.all_finite(Ss[-1])
         )
         # A trajectory row the control cannot act on (e.g. a position constraint at
         # j = 0, relative degree 2) is not a condition on u: enforcing it would only
