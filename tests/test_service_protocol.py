@@ -209,3 +209,89 @@ def test_fail_safe_commands_are_clipped_to_the_filter_bounds():
     np.testing.assert_array_equal(u, np.ones(sc.control_dim))  # |u| ≤ 1 N
     sc.fail_safe = lambda agent, x: np.full(sc.control_dim, np.nan)  # broken: zero, still in bounds
     np.testing.assert_array_equal(server._fail_safe_u(agent, sc.initial_state()), np.zeros(sc.control_dim))
+
+
+def test_internal_error_reply_uses_the_agents_backup_action():
+    # the filter raises unexpectedly: the reply is the agent's backup action at x (docking's
+    # stop controller), not the scenario's zero fail-safe, and within the bounds
+    from rta_service.service.config import ServiceConfig
+    from rta_service.service.server import RTAServer
+    from rta_service.zoo import cwh, get_scenario
+
+    sc = get_scenario("docking-2d")
+    server = RTAServer(sc, ServiceConfig(scenario="docking-2d", warmup=False))
+    agent = sc.agents[0]
+    rt = server.agents[agent]
+
+    def broken(*a, **k):
+        raise RuntimeError("injected")
+
+    rt.rta.filter = broken
+    x = np.array([300.0, -200.0, 0.8, -0.5])
+    ok, body, enc = server.handle_filter(agent, P.dumps(P.filter_request(0, 0.0, x, [0.3, 0.3], 1.0)), P.JSON)
+    reply = P.loads(body, enc)
+    assert ok and reply["fallback"] == P.FALLBACK_INTERNAL and reply["status"] == P.STATUS_FAIL_SAFE
+    A, _ = cwh.cwh_matrices(2)
+    k_stop = float(cwh.lqr_gain(np.zeros((1, 1)), np.ones((1, 1)), np.eye(1), 100 * np.eye(1))[0, 0])
+    expect = np.clip(cwh.MASS * (-A[2:, :2] @ x[:2] - A[2:, 2:] @ x[2:] - k_stop * x[2:]), -1.0, 1.0)
+    assert np.max(np.abs(expect)) > 0.1  # distinguishable from the zero fail-safe
+    np.testing.assert_allclose(reply["u"], expect, rtol=1e-12, atol=1e-12)
+    # a backup that cannot be computed (non-finite, or raising): the scenario fail-safe, in bounds
+    from rta_service.filters.base import MODE_BACKUP
+
+    rt.rta.fallback_action = lambda *a, **k: (np.full(2, np.nan), None, MODE_BACKUP)
+    ok, body, enc = server.handle_filter(agent, P.dumps(P.filter_request(1, 1.0, x, [0.3, 0.3], 1.0)), P.JSON)
+    reply = P.loads(body, enc)
+    assert ok and reply["fallback"] == P.FALLBACK_INTERNAL
+    np.testing.assert_array_equal(reply["u"], np.zeros(2))
+    rt.rta.fallback_action = broken
+    ok, body, enc = server.handle_filter(agent, P.dumps(P.filter_request(2, 2.0, x, [0.3, 0.3], 1.0)), P.JSON)
+    reply = P.loads(body, enc)
+    assert ok and reply["fallback"] == P.FALLBACK_INTERNAL
+    np.testing.assert_array_equal(reply["u"], np.zeros(2))
+
+
+def test_cosim_client_side_fail_safe_is_clipped_to_the_bounds():
+    # every request fails: the loop applies the scenario's fail-safe, clipped to |u| <= 1
+    from rta_service.client import RTATimeout
+    from rta_service.cosim.runner import run_service
+    from rta_service.zoo import get_scenario
+
+    sc = get_scenario("docking-2d")
+    sc.fail_safe = lambda agent, x: np.array([5.0, np.nan]) if x[0] > 0 else np.array([-7.0, 0.2])
+
+    class Client:
+        def reset(self, agent):
+            pass
+
+        def filter(self, *a, **k):
+            raise RTATimeout("no answer")
+
+    class Plant:
+        def reset(self):
+            self.x = sc.initial_state()
+            return self.x.copy()
+
+        def step(self, u_all, dt):
+            self.x = sc.plant_step(self.x, u_all, dt)
+            return self.x.copy()
+
+    res = run_service(sc, Client(), Plant(), steps=3, max_consecutive_errors=100)
+    us = np.asarray(res.us)
+    assert us.shape[-1] == 2 and np.all(np.isfinite(us)) and np.all(np.abs(us) <= 1.0), us
+    np.testing.assert_array_equal(us.reshape(-1, 2)[0], [1.0, 0.0])  # 5 clipped to 1; NaN: zero
+
+
+def test_scenario_filter_cache_is_not_reused_for_a_freed_options_object():
+    # make_filter shares a construction per options; the key must not outlive the object it names
+    import gc
+
+    from rta_service.zoo import get_scenario
+
+    sc = get_scenario("integrator-1d")
+    for i in range(30):
+        fs = [0.01 * (i + 1)]  # a fresh list each time, freed after the call (its id may be reused)
+        f = sc.make_filter("agent", "explicit_asif", fail_safe=fs)
+        assert float(np.asarray(f.fail_safe)[0]) == pytest.approx(0.01 * (i + 1)), i
+        del fs, f
+        gc.collect()

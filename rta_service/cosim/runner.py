@@ -233,6 +233,18 @@ def run_local(scenario, kind: str = "implicit_asif", *, fmu=None, plant_mass: fl
 
 
 # ---------------------------------------------------------------- service
+def client_fail_safe(scenario, agent: str, x, u_lo, u_hi) -> np.ndarray:
+    """The command applied when a request fails: ``scenario.fail_safe(agent, x)``, zero where it
+    raises or is not finite, always clipped to the control bounds ``[u_lo, u_hi]``."""
+    m = int(scenario.control_dim)
+    try:
+        u = np.asarray(scenario.fail_safe(agent, x), np.float64).reshape(m)
+    except Exception:  # noqa: BLE001 - a broken fail-safe must not stop the loop unsafely
+        u = np.zeros(m)
+    u = np.where(np.isfinite(u), u, 0.0)
+    return np.clip(u, u_lo, u_hi)
+
+
 def run_service(scenario, client, plant, *, kind: str = "explicit_asif", steps: int | None = None,
                 progress: Callable[[int, dict], None] | None = None, progress_every: int = 20,
                 max_consecutive_errors: int = 10, service_alive: Callable[[], bool] | None = None,
@@ -255,6 +267,7 @@ def run_service(scenario, client, plant, *, kind: str = "explicit_asif", steps: 
     N, m = len(agents), scenario.control_dim
     monitor = Monitor(scenario, kind) if monitor is None else monitor  # h, φ of the recorded states
     names = monitor.names
+    u_lo, u_hi = monitor.filter.system.control_lower, monitor.filter.system.control_upper
     for a in agents:  # a new run: fresh filter state and seq/t bookkeeping on the service (our agents only)
         client.reset(a)
     x = plant.reset()
@@ -283,7 +296,7 @@ def run_service(scenario, client, plant, *, kind: str = "explicit_asif", steps: 
                 consecutive += 1
                 if consecutive >= max_consecutive_errors or (service_alive is not None and not service_alive()):
                     raise RuntimeError(f"the RTA service stopped answering at step {k} ({agents[i]}): {exc}") from exc
-                u = np.asarray(scenario.fail_safe(a, x), np.float64)
+                u = client_fail_safe(scenario, a, x, u_lo, u_hi)
                 iv[k, i], st[k, i] = True, OTHER_STATUS
             else:
                 rtt[k, i] = (time.perf_counter() - t0) * 1e6

@@ -4,8 +4,9 @@ Threading: Zenoh runs callbacks on its own threads. Each agent's filter
 object (and its seq/t bookkeeping) is guarded by that agent's lock; no
 exception ever leaves a callback (it becomes an error reply or an error
 message, and is counted). The desired command is never passed through
-unchecked: if the filter raises unexpectedly the reply carries the
-fail-safe command with ``fallback = "internal_error"``.
+unchecked: if the filter raises unexpectedly the reply carries the agent's
+backup action (or, when that cannot be computed, the fail-safe command) with
+``fallback = "internal_error"``.
 """
 
 from __future__ import annotations
@@ -136,6 +137,26 @@ class RTAServer:
             u = np.clip(u, system.control_lower, system.control_upper)
         return u
 
+    def _internal_error_u(self, rt: AgentRuntime, x) -> np.ndarray:
+        """The command for an internal error: the agent filter's backup action at ``x`` when it
+        can be computed (finite, from the backup controller), else :meth:`_fail_safe_u`; always
+        within the bounds. The filter state is left as it was (the decision failed)."""
+        fallback = getattr(rt.rta, "fallback_action", None)
+        system = getattr(rt.rta, "system", None)
+        if fallback is not None and system is not None and x is not None and self.cfg.fail_safe != "zero":
+            try:
+                from rta_service.filters.base import MODE_BACKUP
+
+                xa = np.asarray(x, dtype=np.float64).reshape(self.state_dim)
+                if np.all(np.isfinite(xa)):
+                    u, _, mode = fallback(rt.rta.state, xa)
+                    u = np.asarray(u, dtype=np.float64).reshape(self.control_dim)
+                    if int(mode) == MODE_BACKUP and np.all(np.isfinite(u)):
+                        return np.clip(u, system.control_lower, system.control_upper)
+            except Exception:  # noqa: BLE001
+                log.exception("backup action for %s failed; using the fail-safe", rt.name)
+        return self._fail_safe_u(rt.name, x)
+
     def _run_filter(self, rt: AgentRuntime, seq: int, t: float, x, u_des, dt, payload: bytes | None, t0: float) -> dict:
         """Checks seq/t, runs the filter, updates counters. Caller holds rt.lock.
         Raises ProtocolError for rejected requests."""
@@ -160,7 +181,7 @@ class RTAServer:
             log.exception("filter for %s raised; replying with the fail-safe", rt.name)
             rt.errors += 1
             rt.error_codes[P.E_INTERNAL] += 1
-            reply = P.fail_safe_reply(seq, self._fail_safe_u(rt.name, x), P.FALLBACK_INTERNAL)
+            reply = P.fail_safe_reply(seq, self._internal_error_u(rt, x), P.FALLBACK_INTERNAL)
         rt.last_seq, rt.last_t, rt.last_payload = seq, t, payload
         rt.requests += 1
         if reply["intervening"]:

@@ -77,7 +77,7 @@ class Scenario:
         if not self._share_compiled(opts):
             return self.filter_factory(kind, params, **opts)
         # agents differ only by their parameters: one construction, compiled once, per-agent state
-        key = (kind, tuple(sorted((k, id(v)) for k, v in opts.items())))
+        key = (kind, tuple(sorted((k, _option_key(v)) for k, v in opts.items())))
         base = self._filters.get(key)
         if base is None:
             base = self._filters[key] = self.filter_factory(kind, params, **opts)
@@ -137,6 +137,31 @@ class Scenario:
     def _zoh(self, dt):
         Ad, Bc = self._plant.discretize(self.dt if dt is None else float(dt))
         return Ad, Bc[:, :-1], Bc[:, -1]
+
+
+class _Identity:
+    """A cache key for an unhashable option: its identity, holding the object itself, so the
+    key cannot match a later object that reuses the id of a freed one."""
+
+    __slots__ = ("obj",)
+
+    def __init__(self, obj):
+        self.obj = obj
+
+    def __hash__(self):
+        return id(self.obj)
+
+    def __eq__(self, other):
+        return isinstance(other, _Identity) and other.obj is self.obj
+
+
+def _option_key(v):
+    """Hashable options key by value (equal options share a filter); others by identity, held."""
+    try:
+        hash(v)
+    except TypeError:
+        return _Identity(v)
+    return (type(v), v)
 
 
 def standard_factory(system, explicit, implicit, backup, backup_window: int, dt: float):
