@@ -182,27 +182,79 @@ class Constraint:
 
         For ``k < r−1`` the chain needs ``L_g ψk = 0``; if ``L_g ψk ≠ 0`` the
         control enters earlier than declared and the HOCBF would ignore it.
+        And ``L_g ψr-1`` must not be zero at every probe while a higher Lie
+        derivative depends on ``u``: the control enters later than declared, the
+        row would read ``0·u ≥ b`` and the filter could never act (constraints
+        with a custom ``row`` are exempt from this one: their row is given).
+        ``L_g ψr-1 = 0`` at some states only (e.g. ``h = 2(10 − p) − v|v|`` at
+        ``v = 0``) is fine. Probe states where the derivatives are not finite
+        are skipped; if none is left, the error asks for ``probe_states``.
         """
         r = self.relative_degree
-        if r == 1:
+        if self.row is not None and r == 1:
+            return  # the row is given and there is no chain to check
+        X = jnp.asarray(np.stack([np.asarray(x, dtype=np.float64).reshape(-1) for x in probes]))
+        G = _at_probes(lambda x: system.g(x, p), X)
+        with np.errstate(invalid="ignore", over="ignore"):
+            scale = 1.0 + np.max(np.abs(G.reshape(len(X), -1)), axis=1)
+        tol = 1e-9 * scale
+        usable = np.isfinite(scale)
+
+        def lie_g(psi):
+            def at(x):
+                val, grad = jax.value_and_grad(psi)(x)
+                return jnp.concatenate([jnp.reshape(val, 1), grad @ system.g(x, p)])
+
+            out = _at_probes(at, X).reshape(len(X), -1)
+            lg = out[:, 1:]
+            fin = np.all(np.isfinite(out), axis=1)  # ψ and L_g ψ finite
+            with np.errstate(invalid="ignore"):
+                nonzero = fin & (np.max(np.abs(np.where(np.isfinite(lg), lg, 0.0)), axis=1) > tol)
+            return lg, fin, nonzero
+
+        psi = lambda x: self.value(x, p)  # noqa: E731
+        for k in range(r):
+            lg, fin, nonzero = lie_g(psi)
+            if k < r - 1 and np.any(nonzero & usable):
+                i = int(np.flatnonzero(nonzero & usable)[0])
+                raise ValueError(
+                    f"constraint {self.name!r}: declared relative_degree={r}, but L_g ψ{k} = {lg[i]} ≠ 0 at probe "
+                    f"state {np.asarray(X[i])}; the control already enters at order {k + 1}. "
+                    f"Use relative_degree={k + 1}."
+                )
+            usable = usable & fin
+            if k < r - 1:
+                psi = _next_psi(psi, self._chain[k], system, p)
+        if not np.any(usable):
+            raise ValueError(
+                f"constraint {self.name!r}: the Lie derivatives of its HOCBF chain are not finite at any probe "
+                f"state, so its relative_degree={r} cannot be checked; pass probe_states= (states where h and "
+                f"its derivatives are finite, e.g. inside the region it is meant for)"
+            )
+        if self.row is not None or np.any(nonzero & usable):
             return
-        psis = [lambda x: self.value(x, p)]
-        for k in range(r - 1):
-            psis.append(_next_psi(psis[-1], self._chain[k], system, p))
-        for x in probes:
-            x = jnp.asarray(x, jnp.float64)
-            g = system.g(x, p)
-            for k in range(r - 1):
-                lg = np.asarray(jax.grad(psis[k])(x) @ g)
-                if not np.all(np.isfinite(lg)):
-                    continue
-                scale = 1.0 + float(np.max(np.abs(np.asarray(g))))
-                if np.max(np.abs(lg)) > 1e-9 * scale:
-                    raise ValueError(
-                        f"constraint {self.name!r}: declared relative_degree={r}, but L_g ψ{k} = {lg} ≠ 0 at probe "
-                        f"state {np.asarray(x)}; the control already enters at order {k + 1}. "
-                        f"Use relative_degree={k + 1}."
-                    )
+        # L_g ψr-1 = 0 at every usable probe: does the control enter at a higher order?
+        for j in range(r, min(system.n, r + _MAX_EXTRA_ORDERS)):
+            psi = _next_psi(psi, self._chain[min(j - 1, r - 1)], system, p)
+            lg, fin, nonzero = lie_g(psi)
+            if np.any(nonzero & usable):
+                i = int(np.flatnonzero(nonzero & usable)[0])
+                raise ValueError(
+                    f"constraint {self.name!r}: declared relative_degree={r}, but L_g ψ{r - 1} = 0 at every probe "
+                    f"state while L_g ψ{j} = {lg[i]} ≠ 0 at probe state {np.asarray(X[i])}: the control enters at "
+                    f"order {j + 1}, and the barrier row 0·u ≥ b could never act; use relative_degree={j + 1}."
+                )
+
+# Orders beyond the declared relative degree searched for the control (see check_relative_degree).
+_MAX_EXTRA_ORDERS = 3
+
+
+def _at_probes(fn, X):
+    """``fn`` at each probe state (rows of ``X``), as a numpy array: one batched evaluation where it vmaps."""
+    try:
+        return np.asarray(jax.vmap(fn)(X))
+    except Exception:  # noqa: BLE001 - a user function that does not vmap: one probe at a time
+        return np.stack([np.asarray(fn(x)) for x in X])
 
 
 # XLA's CPU runtime runs a program inline only when every buffer in it is at most

@@ -52,10 +52,15 @@ def test_infeasible_qp_returns_backup_never_the_desired_command():
     res = asif.filter(x, np.array([1.0]), 0.1)
     assert res.status == "infeasible" and res.fallback == "backup" and res.mode == "backup"
     np.testing.assert_allclose(res.u, [-1.0])
-    # without a backup: the configured fail-safe
+    # without a backup: the least-violating action (u ≥ 3 wanted, u = 1 the closest in the bounds)
     res2 = rta.ExplicitASIF(double_integrator(), [c], fail_safe=[0.25]).filter(x, np.array([1.0]), 0.1)
-    assert res2.status == "infeasible" and res2.fallback == "fail_safe"
-    np.testing.assert_allclose(res2.u, [0.25])
+    assert res2.status == "infeasible" and res2.fallback == "relaxed" and res2.mode == "relaxed"
+    np.testing.assert_allclose(res2.u, [1.0])
+    # and the configured fail-safe when that cannot be computed either (non-finite row)
+    nan_row = rta.InequalityRow("nan", lambda x, p: jnp.array([1.0]), lambda x, p: jnp.log(-1.0 - x[1] ** 2))
+    res3 = rta.ExplicitASIF(double_integrator(), [c], rows=[nan_row], fail_safe=[0.25]).filter(x, np.array([1.0]), 0.1)
+    assert res3.status == "nonfinite" and res3.fallback == "fail_safe"
+    np.testing.assert_allclose(res3.u, [0.25])
 
 
 def test_object_form_runs_the_backup_as_a_second_program_with_the_same_result():
@@ -197,7 +202,7 @@ def test_enable_disable_at_run_time_does_not_recompile():
     assert not res.intervening and res.active == ()
     asif.set_enabled("wall", True)
     assert asif.filter(x, u, 0.1).intervening
-    assert len(asif._compiled) == 1
+    assert len([key for key in asif._compiled if key != "fallback"]) == 1  # one step program (and its fallback)
     with pytest.raises(KeyError, match="unknown constraint"):
         asif.set_enabled("nope", True)
 

@@ -4,23 +4,36 @@ from __future__ import annotations
 
 from typing import Any, Callable, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import rta_service._x64  # noqa: F401
+from rta_service import small
 from rta_service import status as S
 from rta_service.backup import BackupController
 from rta_service.constraints import Constraint, InequalityRow, unique_names
 from rta_service.filters.base import (
+    MODE_FAIL_SAFE,
     MODE_QP,
+    MODE_RELAXED,
     SOURCE_NONE,
     FilterInfo,
     RTAFilter,
     decide,
     default_fail_safe,
+    is_intervening,
     prepare_inputs,
 )
 from rta_service.filters.safety_qp import slack_layout, solve_safety_qp
+
+
+# Slack weight of every hard row in the relaxed QP (the no-backup fallback), relative to the unit
+# weight of ‖u − u_des‖²: one QP stands in for the lexicographic "least violation, then closest to
+# u_des". Its answer is off the lexicographic optimum by O(‖u − u_des‖ / (RELAX_WEIGHT·|a|)) in u
+# (~1e-8 for unit rows); a larger weight makes the scaled problem ill-conditioned (at 1e10 the
+# active-set solve misses the bounds by 1e-6). Soft constraints keep their own slack weights.
+RELAX_WEIGHT = 1e8
 
 
 def declaration_probes(n: int, extra=None, count: int = 4, seed: int = 0) -> list[np.ndarray]:
@@ -38,7 +51,12 @@ class ExplicitASIF(RTAFilter):
     Solves ``min ‖u − u_des‖²`` subject to ``∇h(f + g u) + α(h) ≥ 0`` for every
     enabled constraint (HOCBF rows for ``relative_degree > 1``), the direct
     rows, and ``u_min ≤ u ≤ u_max``. A failed, infeasible or unverifiable QP
-    gives the backup action (when ``backup`` is given) or the fail-safe.
+    gives the backup action (when ``backup`` is given). Without a backup it
+    gives the least-violating action: the QP again with a slack on every row
+    (weight :data:`RELAX_WEIGHT`; soft constraints keep theirs), so least
+    violation first, then closest to ``u_des``, within the bounds (mode and
+    fallback ``"relaxed"``, status that of the failed QP); the fail-safe only
+    when that fails too (non-finite numbers, invalid input, a failed solve).
 
     Args:
         system: a :class:`~rta_service.ControlAffineSystem`.
@@ -92,12 +110,24 @@ class ExplicitASIF(RTAFilter):
         self.rta_state = rta_state
         self.qp_options = dict(qp_options or {})
         self._layout = slack_layout([c.slack_weight for c in self.constraints] + [None] * len(self.rows))
+        self._relaxed_layout = slack_layout(
+            [RELAX_WEIGHT if c.slack_weight is None else c.slack_weight for c in self.constraints]
+            + [RELAX_WEIGHT] * len(self.rows)
+        )
         for c in self.constraints:
             c.check_relative_degree(system, self.params, declaration_probes(system.n, probe_states))
         self._object_setup()
 
     def barrier_rows(self, state, x, p):
-        """``(A, b, h, phi)``: the QP rows (disabled ones with ``b = -inf``) and the constraint values."""
+        """``(A, b, h, phi)``: the QP rows and the constraint values.
+
+        Disabled rows get ``A = 0``, ``b = -inf`` (the solvers' convention). An
+        enabled row whose ``A`` or ``b`` is not finite, or whose constraint's
+        ``h`` or φ is not, gets ``b = NaN`` (``A`` as computed): the QP then
+        reports ``nonfinite`` instead of reading a ``b = -inf`` from an overflow
+        as a disabled row. The enabled mask is applied after this check, so a
+        disabled constraint's numbers are never looked at.
+        """
         fx, gx = self.system.f(x, p), self.system.g(x, p)
         rows_a, rows_b, hs, phis = [], [], [], []
         for c in self.constraints:
@@ -113,10 +143,61 @@ class ExplicitASIF(RTAFilter):
         A = jnp.stack(rows_a)
         b = jnp.stack(rows_b)
         enabled = jnp.concatenate([state.enabled, jnp.ones(len(self.rows), bool)])
-        b = jnp.where(enabled, b, -jnp.inf)
         h = jnp.stack(hs) if hs else jnp.zeros(0)
         phi = jnp.stack(phis) if phis else jnp.zeros(0)
+        # elementwise only (no reduction here): a non-finite A entry of an enabled row is left for
+        # the QP's own finiteness check, a non-finite b, h or φ becomes b = NaN
+        values_ok = jnp.concatenate([jnp.isfinite(h) & jnp.isfinite(phi), jnp.ones(len(self.rows), bool)])
+        b = jnp.where(enabled, jnp.where(values_ok & jnp.isfinite(b), b, jnp.nan), -jnp.inf)
+        A = jnp.where(enabled[:, None], A, 0.0)
         return A, b, h, phi
+
+    # The object form runs the fallback (the backup, or without one the relaxed QP) as a second
+    # program, only when a decision failed; see RTAFilter._object_form_defers_fallback.
+    def _defers(self) -> bool:
+        return self._object_form_defers_fallback
+
+    @property
+    def supports_deferred_fallback(self) -> bool:
+        # Batched callers of ``step(..., defer_fallback=True)`` apply ``fallback_action(state, x, p)``,
+        # which has no desired command, and the relaxed QP needs one: without a backup the step
+        # keeps its fallback in the graph.
+        return self.backup is not None
+
+    def _relaxed_or_fail_safe(self, u_in, A, b, usable, u_des):
+        """``(u, mode, intervening)``: the relaxed QP's action where it verifies and ``usable``, else the fail-safe."""
+        qp = solve_safety_qp(self.system, u_in, A, b, self._relaxed_layout, self.backend, self.qp_options)
+        ok = usable & (qp.status == S.OK) & small.all_finite(qp.u)
+        fs = self.system.clip(jnp.asarray(self.fail_safe, jnp.float64))
+        u = jnp.where(ok, self.system.clip(jnp.where(jnp.isfinite(qp.u), qp.u, 0.0)), fs)
+        mode = jnp.where(ok, MODE_RELAXED, MODE_FAIL_SAFE).astype(jnp.int32)
+        return u, mode, is_intervening(u, u_des)
+
+    def fallback_action(self, state, x, p=None, u_des=None):
+        """``(u, state', mode)``: the action a failed decision gets (see :meth:`RTAFilter.fallback_action`).
+
+        With a backup: the backup's action. Without one, given ``u_des``: the
+        relaxed QP's least-violating action (the fail-safe when that fails or
+        the inputs are not finite); without ``u_des``: the fail-safe.
+        """
+        if self.backup is not None or u_des is None:
+            return super().fallback_action(state, x, p)
+        p = self.params if p is None else p
+        x = self._to_rta(x, p)
+        x_in, u_in, finite = prepare_inputs(self.system, x, u_des)
+        A, b, _, _ = self.barrier_rows(state, x_in, p)
+        u, mode, _ = self._relaxed_or_fail_safe(u_in, A, b, finite, jnp.asarray(u_des, jnp.float64))
+        return u, state, mode
+
+    def _flat_fallback_fn(self):
+        """The deferred fallback ``(state after the step, x, u_des, p) -> [state', u, mode, intervening]``."""
+
+        def flat_fallback(flat_state, x, u_des, p):
+            u, state, mode = self.fallback_action(self._unflatten_state(flat_state), x, p, u_des=u_des)
+            flags = jnp.stack([mode, is_intervening(u, u_des)]).astype(jnp.float64)
+            return jnp.concatenate([self._flat_state(state), u, flags])
+
+        return small.unroll_small_reductions(flat_fallback)
 
     def step(self, state, x, u_des, dt, p=None, *, defer_fallback=False):
         p = self.params if p is None else p
@@ -125,12 +206,21 @@ class ExplicitASIF(RTAFilter):
         A, b, h, phi = self.barrier_rows(state, x_in, p)
         qp = solve_safety_qp(self.system, u_in, A, b, self._layout, self.backend, self.qp_options)
         status = jnp.where(finite, qp.status, S.INVALID_INPUT)
-        d = decide(self.system, jnp.asarray(u_des, jnp.float64), qp.u, status, MODE_QP, self.backup, self.fail_safe, jnp.asarray(x, jnp.float64), state.c, p,
+        u_des = jnp.asarray(u_des, jnp.float64)
+        d = decide(self.system, u_des, qp.u, status, MODE_QP, self.backup, self.fail_safe, jnp.asarray(x, jnp.float64), state.c, p,
                    defer=defer_fallback)
+        u, mode, intervening = d.u, d.mode, d.intervening
+        if self.backup is None and not defer_fallback:
+            # the least-violating action, solved only when the decision failed (when unbatched)
+            u, mode, intervening = jax.lax.cond(
+                status == S.OK,
+                lambda: (u, mode, intervening),
+                lambda: self._relaxed_or_fail_safe(u_in, A, b, finite, u_des),
+            )
         k = len(self._labels)
         info = FilterInfo(
-            d.intervening, qp.active & (status == S.OK), h, phi, d.status, d.fallback, d.mode,
+            intervening, qp.active & (status == S.OK), h, phi, d.status, d.fallback, mode,
             jnp.full(k, -1, jnp.int32), jnp.int32(SOURCE_NONE),
         )
-        return d.u, state._replace(c=d.c), info
+        return u, state._replace(c=d.c), info
 

@@ -33,7 +33,9 @@ MODE_PRIMARY = 0  # the desired command (possibly clipped to the bounds)
 MODE_QP = 1  # the QP's minimally modified command
 MODE_BACKUP = 2  # the backup controller
 MODE_FAIL_SAFE = 3  # the configured fail-safe action
-MODE_NAMES = {MODE_PRIMARY: "primary", MODE_QP: "qp", MODE_BACKUP: "backup", MODE_FAIL_SAFE: "fail_safe"}
+MODE_RELAXED = 4  # no backup: the least-violating action (the QP relaxed with slack on its rows)
+MODE_NAMES = {MODE_PRIMARY: "primary", MODE_QP: "qp", MODE_BACKUP: "backup", MODE_FAIL_SAFE: "fail_safe",
+              MODE_RELAXED: "relaxed"}
 
 # Where a backup trajectory came from.
 SOURCE_NONE = 0  # the filter uses no trajectory
@@ -94,9 +96,13 @@ class FilterResult:
         status: ``"ok"`` when the filter's own answer was used; otherwise the
             reason it could not be (``"infeasible"``, ``"solver_failed"``,
             ``"nonfinite"``, ``"verify_failed"``, ``"invalid_input"``).
-        fallback: ``None``, or ``"backup"`` / ``"fail_safe"``: the action
-            that replaced a failed decision.
-        mode: ``"primary"``, ``"qp"``, ``"backup"`` or ``"fail_safe"``.
+        fallback: ``None``, or ``"backup"`` / ``"relaxed"`` / ``"fail_safe"``:
+            the action that replaced a failed decision. ``"relaxed"`` (explicit
+            ASIF without a backup): the least-violating action, the QP with
+            slack on its rows (least violation first, then closest to the
+            desired command), within the bounds; ``status`` still names why
+            the QP itself failed.
+        mode: ``"primary"``, ``"qp"``, ``"backup"``, ``"relaxed"`` or ``"fail_safe"``.
         trajectory: for implicit filters, where the backup trajectory came
             from: ``"jax"``, ``"external"``, or ``"model_fallback"`` when an
             external simulator failed and the JAX model stood in; else ``None``.
@@ -578,10 +584,15 @@ def initial_state(constraints, backup, c0=None) -> FilterState:
 
 
 def prepare_inputs(system, x, u_des):
-    """Check shapes (statically: an error at trace time) and sanitise NaN/inf.
+    """Check shapes (statically: an error at trace time), sanitise NaN/inf and clip ``u_des`` to the bounds.
 
     Returns ``(x, u_des, finite)`` with non-finite entries replaced by 0 so
-    the numerics stay finite; ``finite`` says whether the inputs were clean.
+    the numerics stay finite, and the desired command clipped to the control
+    bounds before anything else sees it (a finite but huge command, e.g.
+    1e308, would otherwise overflow inside the QP); ``finite`` says whether
+    the inputs were clean. Callers compare the action against the original
+    ``u_des`` (:func:`is_intervening`), so a clipped command counts as
+    intervened on.
     """
     x = jnp.asarray(x, jnp.float64)
     u_des = jnp.asarray(u_des, jnp.float64)
@@ -590,4 +601,4 @@ def prepare_inputs(system, x, u_des):
     if u_des.shape != (system.m,):
         raise InvalidInputError(f"u_des must have shape ({system.m},), got {u_des.shape}")
     finite = small.all_finite(x, u_des)
-    return jnp.where(jnp.isfinite(x), x, 0.0), jnp.where(jnp.isfinite(u_des), u_des, 0.0), finite
+    return jnp.where(jnp.isfinite(x), x, 0.0), system.clip(jnp.where(jnp.isfinite(u_des), u_des, 0.0)), finite

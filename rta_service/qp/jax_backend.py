@@ -81,6 +81,10 @@ def solve_qp_jax(P, q, A, b, lb, ub, *, max_iter: int = 50, tol: float = 1e-9, c
     bad_row = (d == jnp.inf) | (zero_row & (d > 0))  # 0 >= d > 0, or A z >= +inf
     enabled = (d > -jnp.inf) & ~zero_row
     pre_infeasible = small.any_(bad_row) | small.any_(lb > ub)
+    # A row whose norm overflows (entries beyond ~1e154) would be normalised to zero and silently
+    # dropped, and an unconstrained minimiser that overflows (huge q, tiny P) means nothing:
+    # both are reported as non-finite numerics.
+    finite = finite & small.all_(jnp.isfinite(nrm) | (d == -jnp.inf)) & small.all_(jnp.isfinite(-qs / sq))
     snrm = jnp.where(zero_row, 1.0, nrm)
     N = Ct / snrm[:, None]
     dn = jnp.where(enabled, d / snrm, 0.0)

@@ -132,7 +132,7 @@ class OSQPSolver:
             if zf is not z:
                 code = st.NONFINITE
             elif not (
-                (Az - b >= -vt * scale).all()
+                ((Az - b >= -vt * scale) & ((scale < np.inf) | (b == -np.inf))).all()
                 and (z >= lb - vt * (1.0 + np.where(lb > -np.inf, np.abs(lb), 0.0))).all()
                 and (z <= ub + vt * (1.0 + np.where(ub < np.inf, np.abs(ub), 0.0))).all()
             ):

@@ -26,7 +26,7 @@ def verify(sol_z, A, b, lb, ub, tol=1e-7):
     """True iff ``sol_z`` is finite and satisfies every row and bound within ``tol``.
 
     Row i holds if ``A_i z - b_i >= -tol * (1 + |b_i| + |A_i|·|z|)`` (rows with
-    ``b_i = -inf`` are disabled); bound j holds if
+    ``b_i = -inf`` are disabled; an enabled row whose scale overflows fails); bound j holds if
     ``lb_j - tol*(1+|lb_j|) <= z_j <= ub_j + tol*(1+|ub_j|)``.  NaN in ``b``,
     ``lb`` or ``ub`` makes the answer False.  Works on numpy (returns a numpy
     bool) and on jax arrays / tracers (returns a jax bool scalar, jittable).
@@ -42,7 +42,9 @@ def verify(sol_z, A, b, lb, ub, tol=1e-7):
     zs = xp.where(xp.isfinite(z), z, 0.0)
     As = xp.where(xp.isfinite(A), A, 0.0)
     res = matvec(As, zs) - b  # -inf rows: +inf residual (always hold); NaN b: NaN -> fails
-    rows_ok = every(res >= -tol * row_scale(As, b, zs, xp))
+    scale = row_scale(As, b, zs, xp)
+    # an overflowing scale (|A|·|z| beyond the float range) would accept any residual
+    rows_ok = every((res >= -tol * scale) & ((scale < xp.inf) | (b == -xp.inf)))
     lb_ok = every(zs >= lb - tol * (1.0 + xp.where(xp.isfinite(lb), xp.abs(lb), 0.0)))
     ub_ok = every(zs <= ub + tol * (1.0 + xp.where(xp.isfinite(ub), xp.abs(ub), 0.0)))
     return z_ok & rows_ok & lb_ok & ub_ok
