@@ -77,6 +77,14 @@ raise: the rollout returns ``Trajectory(ok=False, ...)`` with the states after
 the failure point set to NaN (``prop.last_error`` says why), the FMU is
 rewound (or re-instantiated if it cannot be), and the next call retries.
 The plant methods (``advance``, ``reset``) raise :class:`FMUCallError`.
+
+The FMU's word is not taken: a state with NaN/inf that an FMI call returned
+with an OK status, or a state the FMU computed from a non-finite command, is a
+failed call all the same (:class:`~rta_service.fmu.errors.FMUNonFiniteError`,
+a :class:`FMUCallError`): the rollout is ``ok=False`` with NaN from that
+point on (both engines alike), ``step`` returns NaN, and ``advance`` /
+``reset`` raise and keep the last finite live state. A rollout from a
+non-finite ``x0`` fails without calling the FMU.
 """
 
 from __future__ import annotations
