@@ -13,6 +13,7 @@ from rta_service import small
 from rta_service import status as S
 from rta_service.backup import BackupController
 from rta_service.constraints import Constraint, unique_names
+from rta_service.propagators import check_sizes
 from rta_service.filters.base import (
     MODE_BACKUP,
     MODE_PRIMARY,
@@ -87,6 +88,7 @@ class ExplicitSimplex(RTAFilter):
         self.propagator = system if propagator is None else propagator
         if not getattr(self.propagator, "is_jax", False):
             raise ValueError("ExplicitSimplex needs a JAX propagator (is_jax = True)")
+        check_sizes(self.propagator, system.n, system.m, "propagator")
         self.fail_safe = default_fail_safe(system) if fail_safe is None else np.broadcast_to(
             np.asarray(fail_safe, dtype=np.float64), (system.m,)
         )
