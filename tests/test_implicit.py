@@ -195,9 +195,10 @@ def test_external_propagator_keeps_the_mismatched_plant_safe(which):
         res = f.filter(x, np.array([1.0]), DT)
         used.add(res.trajectory)
         assert abs(res.u[0]) <= 1.0
-        if res.status != "ok":  # the model is optimistic about braking: rare, and the backup acts
-            assert res.fallback == "backup"
-            fallbacks += 1
+        # the model is optimistic about braking: rarely the decision fails, and then the backup acts
+        assert (res.status, res.fallback) in {("ok", None), ("infeasible", "backup")}, (res.status, res.fallback)
+        assert res.fallback is None or res.mode == "backup"
+        fallbacks += res.status != "ok"
         x = plant(x, res.u, DT)
         min_gap = min(min_gap, WALL - x[0])
     assert used == {"external"}
