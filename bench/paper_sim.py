@@ -26,13 +26,13 @@ from rta_service.zoo import get_scenario
 
 def deputy_program(sc):
     """The first deputy's filter, state and command, and the compiled core its ``rta.filter`` calls with
-    the flat ``[state, x, u]`` inputs and device parameters it passes: ``(f, x, u, core, inputs, params)``."""
+    the flat ``[state, x, u, dt]`` inputs and device parameters it passes: ``(f, x, u, core, inputs, params)``."""
     agent = sc.agents[0]
     f = sc.make_filter(agent)
     x = sc.initial_state()
     u = sc.primary(agent, x, 0.0)
     f.filter(x, u, 1.0)
-    return f, x, u, f._packed_step(1.0), np.concatenate([f._flat, x, u]), f._device_params()
+    return f, x, u, f._packed_step(), np.concatenate([f._flat, x, u, [1.0]]), f._device_params()
 
 
 def scan_bench(deputies: int, steps: int, repeats: int) -> dict:

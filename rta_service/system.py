@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -162,13 +163,84 @@ def _zoh_matrices(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, 
     return E[:n, :n], E[:n, n:]
 
 
+# Programs that take dt as a traced input collect here, while they are traced, the largest dt
+# their LinearSystems' series are exact for ("limit"), and say whether to take the matrix
+# exponential instead ("exact"): see ``traced_dt``.
+_DT_TRACES: list[dict] = []
+
+
+class traced_dt:
+    """Context for tracing a program whose ``dt`` is an input: ``with traced_dt(exact) as t: ...``.
+
+    Afterwards ``t["limit"]`` is the largest ``dt`` the program is exact for (``inf`` when no
+    LinearSystem saw a traced ``dt``); with ``exact=True`` LinearSystems take the matrix
+    exponential in the graph, exact for every ``dt``.
+    """
+
+    def __init__(self, exact: bool = False):
+        self.state = {"limit": math.inf, "exact": bool(exact)}
+
+    def __enter__(self) -> dict:
+        _DT_TRACES.append(self.state)
+        return self.state
+
+    def __exit__(self, *exc) -> None:
+        _DT_TRACES.remove(self.state)
+
+
+_PHI_TERMS = 12  # powers of A·dt in the series for a traced dt
+_PHI_TOL = 2.0**-56  # its truncation bound: below float64 rounding
+
+
+def _phi1_range(A: np.ndarray, terms: int = _PHI_TERMS, tol: float = _PHI_TOL) -> tuple[int, float]:
+    """``(q, dt_max)``: ``φ1(A·dt) = Σ_k (A·dt)^k / (k+1)!`` truncated after ``(A·dt)^q`` is exact to
+    rounding for every ``0 < dt ≤ dt_max``.
+
+    The tail after ``k = q`` is at most ``‖A^(q+1)‖ dt^(q+1) / (q+2)! · exp(‖A‖ dt)`` (1-norms); a
+    nilpotent ``A`` (integrators) ends the series exactly, ``dt_max = inf``.
+    """
+    n = A.shape[0]
+    power, norms = np.eye(n), []
+    for k in range(1, terms + 2):
+        power = power @ A
+        norms.append(float(np.abs(power).sum(axis=0).max()))  # ‖A^k‖₁
+        if norms[-1] == 0.0:
+            return k - 1, math.inf
+    q, a1, aq = terms, norms[0], norms[terms]
+
+    def log_tail(dt):
+        return math.log(aq) + (q + 1) * math.log(dt) - math.lgamma(q + 3) + a1 * dt
+
+    lo, hi = 0.0, 1.0
+    while log_tail(hi) <= math.log(tol) and hi < 1e300:
+        lo, hi = hi, hi * 2.0
+    if lo == 0.0:
+        lo = hi
+        while log_tail(lo) > math.log(tol) and lo > 1e-300:
+            lo *= 0.5
+        hi = 2.0 * lo
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if log_tail(mid) <= math.log(tol) else (lo, mid)
+    return q, lo
+
+
 class LinearSystem(ControlAffineSystem):
     """``ẋ = A x + B u`` with the exact zero-order-hold discretisation as its propagator.
 
     ``A`` and ``B`` are fixed numpy arrays (changing them means a new
     system); the discretisation for a given ``dt`` is computed once and
     cached, so ``step`` is a matrix-vector product. Inside jit with a traced
-    ``dt`` the matrix exponential is taken in JAX instead.
+    ``dt`` (the object form passes the control period as an input, so a
+    jittering period does not recompile) the same matrices come from
+    ``Ad = I + dt·φ1(A·dt)·A``, ``Bd = dt·φ1(A·dt)·B`` with
+    ``φ1(X) = Σ X^k/(k+1)!`` summed by Horner's rule over a few small matrix
+    products, and ``step`` applies the same series to ``ẋ`` by matrix-vector
+    products (they fuse into few kernels). The series is truncated where its
+    tail is below float64 rounding for this ``A`` (every ``dt`` for a
+    nilpotent ``A``); the object form, told that range while it traces
+    (:class:`traced_dt`), runs a second program that takes the matrix
+    exponential for a ``dt`` beyond it.
     """
 
     def __init__(self, A, B, u_min=None, u_max=None, params=None):
@@ -191,6 +263,7 @@ class LinearSystem(ControlAffineSystem):
         object.__setattr__(self, "A", A)
         object.__setattr__(self, "B", B)
         object.__setattr__(self, "_zoh_cache", {})
+        object.__setattr__(self, "_phi1", _phi1_range(A))
 
     def discretize(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """``(Ad, Bd)`` with ``x⁺ = Ad x + Bd u`` exactly for a zero-order hold of ``dt``."""
@@ -199,18 +272,49 @@ class LinearSystem(ControlAffineSystem):
             self._zoh_cache[key] = _zoh_matrices(self.A, self.B, key)
         return self._zoh_cache[key]
 
-    def _matrices(self, dt):
-        if isinstance(dt, (int, float, np.floating)):
-            Ad, Bd = self.discretize(float(dt))
-            return jnp.asarray(Ad), jnp.asarray(Bd)
-        n, m = self.B.shape  # traced dt: take the exponential in the graph
+    @staticmethod
+    def _static_dt(dt) -> bool:
+        return isinstance(dt, (int, float, np.floating))
+
+    def _expm_matrices(self, dt):
+        n, m = self.B.shape  # the exponential of the augmented matrix, in the graph
         M = jnp.zeros((n + m, n + m)).at[:n, :n].set(self.A).at[:n, n:].set(self.B)
         E = jax.scipy.linalg.expm(M * dt)
         return E[:n, :n], E[:n, n:]
 
+    def _traced_exact(self) -> bool:
+        """For a traced dt: whether the caller's program takes the exponential (its dt is beyond the
+        series' range) rather than the series; the series' range is reported to it."""
+        if _DT_TRACES:
+            _DT_TRACES[-1]["limit"] = min(_DT_TRACES[-1]["limit"], self._phi1[1])
+            return _DT_TRACES[-1]["exact"]
+        return False  # a traced dt outside the object form: the caller keeps dt within the range
+
+    def _matrices(self, dt):
+        if self._static_dt(dt):
+            Ad, Bd = self.discretize(float(dt))
+            return jnp.asarray(Ad), jnp.asarray(Bd)
+        if self._traced_exact():
+            return self._expm_matrices(dt)
+        dt = jnp.asarray(dt, jnp.float64)
+        A, B, eye = jnp.asarray(self.A), jnp.asarray(self.B), jnp.eye(self.A.shape[0])
+        P = eye  # Ad = I + dt·φ1(A dt)·A, Bd = dt·φ1(A dt)·B
+        for k in range(self._phi1[0], 0, -1):
+            P = eye + (dt / (k + 1)) * (A @ P)
+        return eye + dt * (P @ A), dt * (P @ B)
+
     def step(self, x, u, dt, p=None):
-        Ad, Bd = self._matrices(dt)
-        return Ad @ x + Bd @ u
+        if self._static_dt(dt) or self._traced_exact():
+            Ad, Bd = self._matrices(dt)
+            return Ad @ x + Bd @ u
+        dt = jnp.asarray(dt, jnp.float64)
+        x, u = jnp.asarray(x, jnp.float64), jnp.asarray(u, jnp.float64)
+        A, B = jnp.asarray(self.A), jnp.asarray(self.B)
+        w = A @ x + B @ u  # x + dt·φ1(A dt)·ẋ: matrix-vector products only (they fuse)
+        y = w
+        for k in range(self._phi1[0], 0, -1):
+            y = w + (dt / (k + 1)) * (A @ y)
+        return x + dt * y
 
     def rollout(self, x0, backup, c0, horizon_steps: int, dt, p=None) -> Trajectory:
         Ad, Bd = self._matrices(dt)

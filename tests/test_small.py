@@ -149,9 +149,9 @@ def test_filter_object_form_program_has_no_reduce_ops():
     f = rta.ExplicitASIF(sys, cons)
     x, u = np.array([0.0, 0.1, 0.0, 1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0])
     f.filter(x, u, 0.1)
-    inputs = np.concatenate([f._flat, x, u])
-    assert _reduce_ops(f._packed_step(0.1), inputs, f._device_params()) == 0
-    plain = jax.jit(lambda inputs, p: jnp.concatenate(f.step(f.init(), inputs[-9:-3], inputs[-3:], 0.1, p)[:1]))
+    inputs = np.concatenate([f._flat, x, u, [0.1]])  # [state, x, u_des, dt]
+    assert _reduce_ops(f._packed_step(), inputs, f._device_params()) == 0
+    plain = jax.jit(lambda inputs, p: jnp.concatenate(f.step(f.init(), inputs[-10:-4], inputs[-4:-1], 0.1, p)[:1]))
     assert _reduce_ops(plain, inputs, f._device_params()) > 0  # the functional step, not rewritten, has them
 
 

@@ -122,7 +122,7 @@ def test_agent_filters_share_compiled_code_but_not_state():
     x = sc.initial_state()
     r1 = f1.filter(x, sc.primary("deputy1", x, 0.0), 1.0)
     r2 = f2.filter(x, sc.primary("deputy2", x, 0.0), 1.0)
-    # one compilation for both agents: the step for dt = 1 and the deferred backup program
-    assert f1._compiled is f2._compiled and sorted(map(str, f1._compiled)) == ["1.0", "fallback"]
+    # one compilation for both agents: the step (for every dt: it is an input) and the deferred backup program
+    assert f1._compiled is f2._compiled and sorted(f1._compiled) == ["fallback", "step"]
     assert r1.values["chief_collision"] != r2.values["chief_collision"]  # each sees its own deputy
     assert f1.params is not f2.params and f1._flat is not f2._flat

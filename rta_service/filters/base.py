@@ -27,6 +27,7 @@ import numpy as np
 import rta_service._x64  # noqa: F401
 from rta_service import small
 from rta_service import status as S
+from rta_service.system import traced_dt
 
 # Which action a decision used.
 MODE_PRIMARY = 0  # the desired command (possibly clipped to the bounds)
@@ -338,7 +339,8 @@ class RTAFilter:
         leaves, self._state_tree = jax.tree_util.tree_flatten(self.init())
         self._state_leaves = [(np.shape(a), np.asarray(a).dtype) for a in leaves]
         self._state_size = sum(int(np.prod(shape)) for shape, _ in self._state_leaves)
-        self._compiled: dict[float, Callable] = {}
+        self._compiled: dict[str, Callable] = {}  # "step" (dt is an input), "fallback", "step_exact"
+        self._dt_range = [math.inf]  # the largest dt "step" is exact for (learnt as it is traced)
         self._defer_on = self._defers()
         self._flat = np.asarray(self._flat_state(self.init()))
         labels = self.row_labels
@@ -405,12 +407,21 @@ class RTAFilter:
     def _defers(self) -> bool:
         return self._object_form_defers_fallback and getattr(self, "backup", None) is not None
 
-    def _flat_step_fn(self, dt: float):
-        """The unjitted object-form step ``(flat state, x, u_des, p) -> [state', packed info]``."""
-        kw = {"defer_fallback": True} if self._defers() else {}
+    def _flat_step_fn(self, exact: bool = False, dt_range: list | None = None):
+        """The unjitted object-form step ``(flat state, x, u_des, dt, p) -> [state', packed info]``.
 
-        def flat_step(flat_state, x, u_des, p):
-            u, state, info = self.step(self._unflatten_state(flat_state), x, u_des, dt, p, **kw)
+        ``dt`` is a traced scalar: one program serves every control period. Tracing it writes
+        into ``dt_range[0]`` the largest ``dt`` it is exact for (a ``LinearSystem`` propagator
+        discretises by a series with a range; ``exact=True`` takes the matrix exponential instead).
+        """
+        kw = {"defer_fallback": True} if self._defers() else {}
+        dt_range = self._dt_range if dt_range is None else dt_range
+
+        def flat_step(flat_state, x, u_des, dt, p):
+            with traced_dt(exact) as traced:
+                u, state, info = self.step(self._unflatten_state(flat_state), x, u_des, dt, p, **kw)
+            if not exact:
+                dt_range[0] = min(dt_range[0], traced["limit"])
             return jnp.concatenate([self._flat_state(state), pack_info(u, info)])
 
         return small.unroll_small_reductions(flat_step)
@@ -426,22 +437,26 @@ class RTAFilter:
         return small.unroll_small_reductions(flat_fallback)
 
     def _split_inputs(self, inputs):
+        """``inputs = [flat state, x, u_des, dt]`` -> ``(flat state, x, u_des, dt)``."""
         k, n = self._state_size, self.system.n
-        return inputs[:k], inputs[k : k + n], inputs[k + n :]
+        return inputs[:k], inputs[k : k + n], inputs[k + n : -1], inputs[-1]
 
-    def _packed_step(self, dt: float):
-        fn = self._compiled.get(dt)
+    def _packed_step(self, exact: bool = False):
+        """The compiled object-form step on ``(inputs, p)``, one for every ``dt`` (``exact``: the one for a
+        ``dt`` beyond ``_dt_range``)."""
+        key = "step_exact" if exact else "step"
+        fn = self._compiled.get(key)
         if fn is None:
-            step = self._flat_step_fn(dt)
-            # inputs = [flat state, x, u_des]: one transfer instead of three
-            fn = self._compiled[dt] = jax.jit(lambda inputs, p: step(*self._split_inputs(inputs), p))
+            step = self._flat_step_fn(exact)
+            # inputs = [flat state, x, u_des, dt]: one transfer instead of four
+            fn = self._compiled[key] = jax.jit(lambda inputs, p: step(*self._split_inputs(inputs), p))
         return fn
 
     def _packed_fallback(self):
         fn = self._compiled.get("fallback")
         if fn is None:
             fallback = self._flat_fallback_fn()
-            fn = self._compiled["fallback"] = jax.jit(lambda inputs, p: fallback(*self._split_inputs(inputs), p))
+            fn = self._compiled["fallback"] = jax.jit(lambda inputs, p: fallback(*self._split_inputs(inputs)[:3], p))
         return fn
 
     def _apply_deferred_fallback(self, flat: np.ndarray, inputs: np.ndarray, p) -> np.ndarray:
@@ -464,7 +479,8 @@ class RTAFilter:
         Args:
             x: the system state (or any object, with ``state_converter``).
             u_des: the primary controller's command, shape ``(m,)``.
-            dt: the control period in seconds (one compilation per value).
+            dt: the control period in seconds; an input of the compiled program, so
+                a period that jitters from call to call does not recompile.
             p: parameter pytree; defaults to the filter's ``params``.
 
         Raises:
@@ -474,12 +490,12 @@ class RTAFilter:
         system = self.system
         xv = self._as_state_vector(x, check_finite=False)
         uv = _checked_vector(u_des, system.m, "u_des", check_finite=False)
-        inputs = np.concatenate([self._flat, xv, uv])  # the filter state is always finite
+        if dt.__class__ is not float or not 0.0 < dt < math.inf:  # the common case: two comparisons
+            dt = _checked_dt(dt)
+        inputs = np.concatenate([self._flat, xv, uv, (dt,)])  # the filter state is always finite
         if _any_nonfinite(inputs):
             _raise_if_nonfinite(xv, "state")
             _raise_if_nonfinite(uv, "u_des")
-        if dt.__class__ is not float or dt not in self._compiled:  # a compiled dt is known good
-            dt = _checked_dt(dt)
         p = self._device_params() if p is None else p
         flat = np.asarray(self._run(dt, inputs, p))
         k = self._state_size
@@ -505,12 +521,18 @@ class RTAFilter:
         return cached[1]
 
     def _run(self, dt, inputs, p):
-        """One object-form step on ``inputs = [flat state, x, u_des]``: the flat vector ``[new state, packed
-        info]``. Hybrid filters override this."""
-        return self._packed_step(dt)(inputs, p)
+        """One object-form step on ``inputs = [flat state, x, u_des, dt]`` (``dt`` also as the host float):
+        the flat vector ``[new state, packed info]``. Hybrid filters override this."""
+        fn = self._compiled.get("step")
+        if fn is not None and dt <= self._dt_range[0]:
+            return fn(inputs, p)
+        out = self._packed_step()(inputs, p)  # its first call traces it, which sets the range
+        if dt > self._dt_range[0]:  # beyond a LinearSystem series' range (rare): the exponential
+            out = self._packed_step(exact=True)(inputs, p)
+        return out
 
     def warmup(self, x, u_des, dt: float) -> None:
-        """Compile for ``dt`` without changing the filter state."""
+        """Compile the object form (for every ``dt``: it is an input) without changing the filter state."""
         saved = self._flat
         self.filter(x, u_des, dt)
         self._flat = saved

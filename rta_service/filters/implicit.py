@@ -247,18 +247,32 @@ class _Implicit(RTAFilter):
     def _run(self, dt, inputs, p):
         if not self._external:
             return super()._run(dt, inputs, p)
-        _, x, u_des = self._split_inputs(inputs)
-        ext = self._host_trajectory(self.state, x, u_des, dt, p)
-        fn = self._compiled_ext.get(dt)
+        _, x, u_des, _ = self._split_inputs(inputs)
+        ext = self._host_trajectory(self.state, x, u_des, dt, p)  # the simulator gets the host float
+        fn = self._compiled_ext.get("step")
+        if fn is not None and dt <= self._dt_range[0]:
+            return fn(inputs, p, ext)
+        out = self._packed_ext()(inputs, p, ext)  # its first call traces it, which sets the range
+        if dt > self._dt_range[0]:  # beyond a LinearSystem series' range (rare): the exponential
+            out = self._packed_ext(exact=True)(inputs, p, ext)
+        return out
+
+    def _packed_ext(self, exact=False):
+        """The compiled core on a host trajectory, one for every dt: the model's dt is the traced inputs[-1]."""
+        key = "step_exact" if exact else "step"
+        fn = self._compiled_ext.get(key)
         if fn is None:
 
             def packed(inputs, p, ext):
-                flat_state, x, u_des = self._split_inputs(inputs)
-                u, state, info = self._core(self._unflatten_state(flat_state), x, u_des, dt, p, ext)
+                flat_state, x, u_des, dt_in = self._split_inputs(inputs)
+                with traced_dt(exact) as traced:
+                    u, state, info = self._core(self._unflatten_state(flat_state), x, u_des, dt_in, p, ext)
+                if not exact:
+                    self._dt_range[0] = min(self._dt_range[0], traced["limit"])
                 return jnp.concatenate([self._flat_state(state), pack_info(u, info)])
 
-            fn = self._compiled_ext[dt] = jax.jit(small.unroll_small_reductions(packed))
-        return fn(inputs, p, ext)
+            fn = self._compiled_ext[key] = jax.jit(small.unroll_small_reductions(packed))
+        return fn
 
 
 class ImplicitSimplex(_Implicit):

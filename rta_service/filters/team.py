@@ -12,6 +12,7 @@ and each gets its own :class:`FilterResult`, the same as N separate
 
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import jax
@@ -62,6 +63,7 @@ class TeamFilter:
             raise ValueError(f"the agents' parameters must share one structure and shapes: {exc}") from exc
         self.params = jax.device_put(stacked)
         self._compiled: dict = {}
+        self._dt_range = [math.inf]  # the largest dt "step" is exact for (learnt as it is traced)
         self.reset()
 
     # -- state -------------------------------------------------------------
@@ -77,20 +79,36 @@ class TeamFilter:
 
     # -- programs ----------------------------------------------------------
     def _split(self, inputs):
+        """``inputs = [N flat states, x, N u_des, dt]`` -> ``(states (N, k), x, u_des (N, m), dt)``."""
         N, k, n, m = self.size, self.filt._state_size, self.filt.system.n, self.filt.system.m
-        return inputs[: N * k].reshape(N, k), inputs[N * k : N * k + n], inputs[N * k + n :].reshape(N, m)
+        return (inputs[: N * k].reshape(N, k), inputs[N * k : N * k + n], inputs[N * k + n : -1].reshape(N, m),
+                inputs[-1])
 
-    def _vmapped(self, key, one):
-        """Compile ``one`` (a per-agent flat program) vmapped over the agents, and keep it under ``key``."""
-        batched = jax.vmap(one, in_axes=(0, None, 0, 0))
-        fn = self._compiled[key] = jax.jit(lambda inputs, P: batched(*self._split(inputs), P))
+    def _packed_step(self, exact: bool = False):
+        """The compiled team step on ``(inputs, P)``; ``dt`` is an input, so one program serves every period
+        (``exact``: the one for a ``dt`` beyond ``_dt_range``, see :meth:`RTAFilter._run`)."""
+        key = "step_exact" if exact else "step"
+        fn = self._compiled.get(key)
+        if fn is None:
+            batched = jax.vmap(self.filt._flat_step_fn(exact, self._dt_range), in_axes=(0, None, 0, None, 0))
+            fn = self._compiled[key] = jax.jit(lambda inputs, P: batched(*self._split(inputs), P))
         return fn
 
-    def _packed_step(self, dt: float):
-        return self._compiled.get(dt) or self._vmapped(dt, self.filt._flat_step_fn(dt))
+    def _run(self, dt, inputs):
+        fn = self._compiled.get("step")
+        if fn is not None and dt <= self._dt_range[0]:
+            return fn(inputs, self.params)
+        out = self._packed_step()(inputs, self.params)  # its first call traces it, which sets the range
+        if dt > self._dt_range[0]:
+            out = self._packed_step(exact=True)(inputs, self.params)
+        return out
 
     def _packed_fallback(self):
-        return self._compiled.get("fallback") or self._vmapped("fallback", self.filt._flat_fallback_fn())
+        fn = self._compiled.get("fallback")
+        if fn is None:
+            batched = jax.vmap(self.filt._flat_fallback_fn(), in_axes=(0, None, 0, 0))
+            fn = self._compiled["fallback"] = jax.jit(lambda inputs, P: batched(*self._split(inputs)[:3], P))
+        return fn
 
     # -- the call ----------------------------------------------------------
     def filter(self, x, u_des, dt: float) -> list[FilterResult]:
@@ -109,13 +127,13 @@ class TeamFilter:
             raise InvalidInputError(f"u_des must be numeric, shape ({N}, {m}): {exc}") from exc
         if U.shape != (N, m):
             raise InvalidInputError(f"u_des must have shape ({N}, {m}) (one row per agent), got {U.shape}")
-        inputs = np.concatenate([self._flat.ravel(), xv, U.ravel()])
+        if dt.__class__ is not float or not 0.0 < dt < math.inf:
+            dt = _checked_dt(dt)
+        inputs = np.concatenate([self._flat.ravel(), xv, U.ravel(), (dt,)])
         if _any_nonfinite(inputs):
             _raise_if_nonfinite(xv, "state")
             _raise_if_nonfinite(U.ravel(), "u_des")
-        if dt.__class__ is not float or dt not in self._compiled:
-            dt = _checked_dt(dt)
-        out = np.asarray(self._packed_step(dt)(inputs, self.params))
+        out = np.asarray(self._run(dt, inputs))
         failed = out[:, k + m + 2] == 1.0
         # the backup, as a second program, for the agents that need it (compiled on the first call)
         if f._defer_on and (True in failed.tolist() or "fallback" not in self._compiled):
