@@ -51,7 +51,10 @@ def cwh_deputy_filter(backend: str) -> rta.ExplicitASIF:
     cons.append(rta.Constraint("speed", lambda x, p: 0.2 + 4 * N_ORB * norm(x[:3]) - norm(x[3:]), alpha=(0.1, 0.1)))
     for k, axis in enumerate("xyz"):
         cons.append(rta.Constraint(f"v{axis}", lambda x, p, k=k: 4.0 - x[3 + k] ** 2, alpha=(0.1, 0.01)))
-    cons.append(rta.Constraint("altitude", lambda x, p: 800.0 - norm(x[:3]), alpha=(0.01, 0.001)))
+    # 800 − ‖r‖ alone has relative degree 2 (a filter refuses it at degree 1): the radial
+    # velocity, looked 10 s ahead, puts the control into its first derivative
+    cons.append(rta.Constraint("altitude", lambda x, p: 800.0 - norm(x[:3]) - 10.0 * (x[:3] @ x[3:]) / norm(x[:3]),
+                               alpha=(0.01, 0.001)))
     return rta.ExplicitASIF(sys, cons, backend=backend)
 
 

@@ -26,5 +26,7 @@ def test_inspection_reproduces_reference(hocbf, expected):
     assert d >= 10.0
     assert d == pytest.approx(expected, abs=0.001)
     assert d == pytest.approx(10.85 if hocbf else 10.0, abs=0.01)  # the reference run's figure
+    # pinned as the README prints them: 10.003 m / 10.85 m, 9,960 interventions
+    assert (round(d, 2) if hocbf else round(d, 3)) == (10.85 if hocbf else 10.003)
     # the reference run intervened on 9,959 of 10,000 deputy steps; this one on 9,960
-    assert 9955 <= s["interventions"] <= 9965
+    assert s["interventions"] == 9960
