@@ -251,8 +251,8 @@ _MAX_EXTRA_ORDERS = 3
 
 def _at_probes(fn, X):
     """``fn`` at each probe state (rows of ``X``), as a numpy array: one batched evaluation where it vmaps."""
-    try:
-        return np.asarray(jax.vmap(fn)(X))
+    try:  # compiled: op-by-op dispatch of nested gradients costs several times the compile
+        return np.asarray(jax.jit(jax.vmap(fn))(X))
     except Exception:  # noqa: BLE001 - a user function that does not vmap: one probe at a time
         return np.stack([np.asarray(fn(x)) for x in X])
 

@@ -283,12 +283,13 @@ class LinearSystem(ControlAffineSystem):
         return E[:n, :n], E[:n, n:]
 
     def _traced_exact(self) -> bool:
-        """For a traced dt: whether the caller's program takes the exponential (its dt is beyond the
-        series' range) rather than the series; the series' range is reported to it."""
+        """For a traced dt: whether to take the exponential rather than the series. Inside the object
+        form's programs (:class:`traced_dt`) the series' range is reported and the exponential is
+        used only beyond it; anywhere else (a user's own jit with a traced dt) always."""
         if _DT_TRACES:
             _DT_TRACES[-1]["limit"] = min(_DT_TRACES[-1]["limit"], self._phi1[1])
             return _DT_TRACES[-1]["exact"]
-        return False  # a traced dt outside the object form: the caller keeps dt within the range
+        return True  # a traced dt outside the object form: nothing checks its range, so be exact
 
     def _matrices(self, dt):
         if self._static_dt(dt):

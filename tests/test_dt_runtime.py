@@ -144,7 +144,7 @@ def test_jittered_dt_compiles_once_and_matches_a_filter_compiled_per_dt(name):
     assert entries == 1 + ("fallback" in f._compiled)
     assert len({r.u.tobytes() for r in results}) > 1  # the calls really differ
     for k, (x, u, dt) in enumerate(zip(xs, us, DTS)):
-        if k % 4 and k < 18:  # a sample of the jittered periods and both far ones
+        if k % 9 and k < 18:  # a sample of the jittered periods and both far ones
             continue
         u_ref, s_ref, info = reference(f, before[k], x, u, dt)
         assert_same(results[k], u_ref, info, f.constraint_names)

@@ -289,7 +289,7 @@ def test_scenario_filter_cache_is_not_reused_for_a_freed_options_object():
     from rta_service.zoo import get_scenario
 
     sc = get_scenario("integrator-1d")
-    for i in range(30):
+    for i in range(12):  # a freed list's id is reused within a few rounds
         fs = [0.01 * (i + 1)]  # a fresh list each time, freed after the call (its id may be reused)
         f = sc.make_filter("agent", "explicit_asif", fail_safe=fs)
         assert float(np.asarray(f.fail_safe)[0]) == pytest.approx(0.01 * (i + 1)), i
