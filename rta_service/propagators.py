@@ -140,7 +140,19 @@ def jitted_backup(backup) -> Callable:
     return fn
 
 
-class RK4Propagator:
+class _SystemSizes:
+    """A propagator of ``self.system``: its state and input sizes (checked against a filter's at build)."""
+
+    @property
+    def n(self) -> int:
+        return self.system.n
+
+    @property
+    def m(self) -> int:
+        return self.system.m
+
+
+class RK4Propagator(_SystemSizes):
     """RK4 with ``substeps`` per step on a control-affine system (zero-order hold on u). Pure JAX."""
 
     is_jax = True
@@ -155,14 +167,6 @@ class RK4Propagator:
         self.system = system
         self.substeps = int(substeps)
 
-    @property
-    def n(self) -> int:
-        return self.system.n
-
-    @property
-    def m(self) -> int:
-        return self.system.m
-
     def step(self, x, u, dt, p=None):
         from rta_service.system import rk4_step
 
@@ -174,7 +178,7 @@ class RK4Propagator:
         return rollout_with(self.step, self.system, x0, backup, c0, horizon_steps, dt, p)
 
 
-class ExactLinearPropagator:
+class ExactLinearPropagator(_SystemSizes):
     """The exact zero-order-hold discretisation of a :class:`~rta_service.LinearSystem`. Pure JAX."""
 
     is_jax = True
@@ -185,14 +189,6 @@ class ExactLinearPropagator:
         if not isinstance(system, LinearSystem):
             raise TypeError("ExactLinearPropagator needs a LinearSystem")
         self.system = system
-
-    @property
-    def n(self) -> int:
-        return self.system.n
-
-    @property
-    def m(self) -> int:
-        return self.system.m
 
     def step(self, x, u, dt, p=None):
         return self.system.step(x, u, dt, p)
