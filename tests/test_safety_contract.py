@@ -54,6 +54,13 @@ def expect_info(row: str, u, info: rta.FilterInfo) -> None:
     expect(row, rta.status.STATUS_NAMES[int(info.status)], mode if bool(info.fallback) else None, mode)
 
 
+def refused(row: str, match: str):
+    """``pytest.raises`` for the error class docs/safety.md's build row ``row`` names (``error: `X` ...``)."""
+    m = re.match(r"error: `(\w+)`", TABLE[row]["action"])
+    assert m, f"row {row}: its action should name the error, got {TABLE[row]['action']!r}"
+    return pytest.raises({"ValueError": ValueError, "TypeError": TypeError}[m.group(1)], match=match)
+
+
 def test_every_row_names_a_test_that_exists():
     assert len(TABLE) >= 20
     defined: dict[str, set[str]] = {}
@@ -240,9 +247,8 @@ def test_iasif_simulator_raises():
 
 
 def test_build_relative_degree():
-    TABLE["build-relative-degree"]  # this row's case:
     position = rta.Constraint("wall", lambda x, p: WALL - x[0])  # left at relative_degree=1
-    with pytest.raises(ValueError, match="relative_degree=2"):
+    with refused("build-relative-degree", "relative_degree=2"):
         rta.ExplicitASIF(double_integrator(), [position])
 
 
@@ -264,9 +270,8 @@ class ThreeInputModel(rta.RK4Propagator):
 
 
 def test_build_sizes():
-    TABLE["build-sizes"]  # this row's case:
     for kind in (rta.ImplicitASIF, rta.ImplicitSimplex):
-        with pytest.raises(ValueError, match="has 6 states but the system has 2"):
+        with refused("build-sizes", "has 6 states but the system has 2"):
             kind(cart(), [POSITION], STOP, propagator=SixStateSimulator())
-    with pytest.raises(ValueError, match="has 3 inputs but the system has 1"):
+    with refused("build-sizes", "has 3 inputs but the system has 1"):
         rta.ExplicitSimplex(cart(), [WALL_C], BRAKE, propagator=ThreeInputModel())
