@@ -29,6 +29,13 @@ from rta_service.propagators import (
     Trajectory,
 )
 from rta_service.system import ControlAffineSystem, LinearSystem
+from rta_service.registry import (
+    FilterRecipe,
+    filter_kinds,
+    register_filter_kind,
+    register_scenario,
+    scenario_names,
+)
 
 __version__ = "0.1.0"
 
@@ -40,6 +47,7 @@ __all__ = [
     "ExplicitASIF",
     "ExplicitSimplex",
     "FilterInfo",
+    "FilterRecipe",
     "FilterResult",
     "FilterState",
     "ImplicitASIF",
@@ -56,5 +64,9 @@ __all__ = [
     "RTAFilter",
     "TeamFilter",
     "Trajectory",
+    "filter_kinds",
+    "register_filter_kind",
+    "register_scenario",
+    "scenario_names",
     "status",
 ]

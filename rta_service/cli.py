@@ -19,6 +19,7 @@ _COMMAND_MODULES = [
     "rta_service.service.cli",
     "rta_service.fmu.cli",
     "rta_service.cosim.cli",
+    "rta_service.demo",
 ]
 
 

@@ -107,7 +107,7 @@ def test_cosim_mass_mismatch_over_the_service(tmp_path, fmu, docking_service, ca
 
 def test_cosim_local_implicit_on_fmu_trajectories(tmp_path, fmu, capsys):
     out = tmp_path / "local"
-    rc = main(["cosim", "--local", "--rta", "implicit_asif", "--fmu", str(fmu), "--steps", "200", "--out", str(out),
+    rc = main(["cosim", "--local", "--filter-kind", "implicit_asif", "--fmu", str(fmu), "--steps", "200", "--out", str(out),
                "--no-progress"])
     assert rc == 0, capsys.readouterr()
     s = json.loads((out / "summary.json").read_text())

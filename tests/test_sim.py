@@ -9,7 +9,9 @@ import pytest
 from rta_service.cli import main
 from rta_service.sim import simulate_batch, simulate_loop, simulate_scan
 from rta_service.sim.runner import FALLBACK_BATCH, _stack_states, make_step
-from rta_service.zoo import KINDS, get_scenario
+from rta_service.zoo import get_scenario
+
+KINDS = ("explicit_asif", "explicit_simplex", "implicit_asif", "implicit_simplex")
 
 
 @pytest.mark.parametrize("name,kind,steps", [
@@ -126,7 +128,7 @@ def test_cli_simulate_writes_documented_files(tmp_path):
 
 
 def test_cli_simulate_loop_and_verify(tmp_path):
-    rc = main(["simulate", "integrator", "--out", str(tmp_path / "a"), "--mode", "loop", "--rta", "implicit_asif", "--steps", "30"])
+    rc = main(["simulate", "integrator", "--out", str(tmp_path / "a"), "--mode", "loop", "--filter-kind", "implicit_asif", "--steps", "30"])
     assert rc == 0
     assert (tmp_path / "a" / "figures" / "integrator.png").exists()
     rc = main(["verify", "docking-2d", "--samples", "20", "--steps", "100", "--batch", "10", "--out", str(tmp_path / "v")])

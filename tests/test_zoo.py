@@ -5,7 +5,7 @@ import pytest
 
 import rta_service as rta
 from rta_service.service.scenario import check_scenario
-from rta_service.zoo import KINDS, SCENARIOS, get_scenario
+from rta_service.zoo import get_scenario
 from rta_service.zoo import cwh
 
 
@@ -27,9 +27,13 @@ def test_contract(name):
     assert r.u.shape == (sc.control_dim,) and r.status == "ok"
 
 
+BUILTIN_KINDS = ("explicit_asif", "explicit_simplex", "implicit_asif", "implicit_simplex")
+
+
 def test_registry_names():
-    assert {"inspection", "docking-2d", "docking-3d", "integrator"} <= set(SCENARIOS)
-    with pytest.raises(KeyError):
+    assert {"inspection", "docking-2d", "docking-3d", "integrator"} <= set(rta.scenario_names())
+    assert rta.filter_kinds()[:4] == BUILTIN_KINDS
+    with pytest.raises(KeyError, match="unknown scenario 'nope'.*inspection"):
         get_scenario("nope")
 
 
@@ -80,7 +84,7 @@ def test_hocbf_variant_declares_relative_degree_two():
 def test_all_kinds_build(name):
     sc = get_scenario(name)
     x = sc.initial_state()
-    for kind in KINDS:
+    for kind in BUILTIN_KINDS:
         f = sc.make_filter(sc.agents[0], kind)
         assert isinstance(f, rta.RTAFilter)
         r = f.filter(x, sc.primary(sc.agents[0], x, 0.0), sc.dt)

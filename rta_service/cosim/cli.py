@@ -1,14 +1,15 @@
-"""``rta-service cosim`` and ``rta-service demo``.
+"""``rta-service cosim``: argparse builds :class:`CosimOptions`; :func:`main` runs them (``demo`` too,
+see :mod:`rta_service.demo`).
 
-``cosim``: a zoo scenario whose plant is an FMU (one instance per agent, the
+``cosim``: a registered scenario whose plant is an FMU (one instance per agent, the
 truth model); the primary controller and the plant run here; every filter
 decision is a request to the RTA service over Zenoh (a service already
 answering at ``--connect``, or one started as a subprocess on a free loopback
 port). ``--local`` runs the filters in this process instead (implicit kinds
 then roll their backup trajectories out on the FMU).
 
-``demo``: the project's main job on embedded defaults: the 5-deputy
-inspection, 5 FMU plants, the service started in peer mode, 2000 steps.
+``demo`` (:mod:`rta_service.demo`) is ``cosim`` on embedded defaults: the
+5-deputy inspection, 5 FMU plants, the service started in peer mode.
 
 Exit status: 0 success; 1 a constraint was violated; 2 an error (service,
 FMU, failed requests); 130 interrupted. The service subprocess is always
@@ -20,21 +21,50 @@ from __future__ import annotations
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
+from rta_service import flags
+from rta_service.flags import DEFAULT_FILTER_KIND
+
 EXIT_OK, EXIT_VIOLATION, EXIT_ERROR, EXIT_INTERRUPTED = 0, 1, 2, 130
-COSIM_SCENARIOS = ("docking-3d", "inspection")
-KIND_CHOICES = ("explicit_asif", "explicit_simplex", "implicit_asif", "implicit_simplex")
+FMU_TAG = "cwh-fmu"  # the registry tag of scenarios whose plant the bundled CWH FMU is
 
 
-def _listen(args) -> str | None:
+@dataclass
+class CosimOptions:
+    """What ``cosim`` (and ``demo``) run, apart from argparse."""
+
+    scenario: str = "docking-3d"
+    out: Path = Path("rta-cosim-out")
+    filter_kind: str = DEFAULT_FILTER_KIND
+    fmu: Path | None = None  # default: the bundled CWH FMU, built if needed
+    steps: int | None = None
+    mass: float = 12.0
+    connect: list[str] | None = None  # a service already answering there
+    listen: str | None = None  # the started service's endpoint (default: a free loopback port)
+    service_name: str = "rta"
+    no_progress: bool = False
+    local: bool = False
+    demo: bool = False  # named "demo" in messages
+
+
+def options_from_args(args, **fixed) -> CosimOptions:
+    """The options of a parsed ``cosim``/``demo`` command line (``fixed`` overrides; raises ConfigError)."""
     from .service import endpoint
 
-    if args.listen:
-        return args.listen
-    if args.port:
-        return endpoint(args.port)
-    return None
+    listen = flags.endpoints("--listen", args.listen)
+    if listen and len(listen) > 1:
+        raise flags.ConfigError("--listen", f"the started service listens on one endpoint, got {listen}")
+    listen = listen[0] if listen else (endpoint(args.port) if args.port else None)
+    values = dict(scenario=getattr(args, "scenario", None), out=Path(args.out),
+                  filter_kind=getattr(args, "filter_kind", DEFAULT_FILTER_KIND),
+                  fmu=Path(args.fmu) if args.fmu else None, steps=args.steps, mass=float(args.mass),
+                  connect=flags.endpoints("--connect", args.connect), listen=listen,
+                  service_name=flags.service_name("--service-name", args.service_name),
+                  no_progress=bool(args.no_progress), local=bool(getattr(args, "local", False)))
+    values.update(fixed)
+    return CosimOptions(**values)
 
 
 def _term_to_interrupt():
@@ -85,8 +115,8 @@ def _print_summary(summary: dict, out: Path, wall_s: float) -> None:
     print("\n".join(lines), flush=True)
 
 
-def run(args, *, scenario_name: str, demo: bool = False) -> int:
-    """Shared body of ``cosim`` and ``demo``."""
+def main(args: CosimOptions) -> int:
+    """Run a co-simulation; returns the exit status (``EXIT_*``)."""
     from tqdm import tqdm
 
     from rta_service.fmu import FMUError, build_fmu
@@ -100,17 +130,18 @@ def run(args, *, scenario_name: str, demo: bool = False) -> int:
     old_term = _term_to_interrupt()
     out = Path(args.out)
     client = sp = plant = None
+    demo = args.demo
     tag = "rta-service demo" if demo else "rta-service cosim"
     try:
-        fmu = Path(args.fmu) if args.fmu else build_fmu()
-        sc = get_scenario(scenario_name)
+        fmu = args.fmu or build_fmu()
+        sc = get_scenario(args.scenario)
         steps = sc.steps if args.steps is None else int(args.steps)
         if steps < 1:
             raise ValueError("--steps must be >= 1")
-        kind = args.rta
+        kind = args.filter_kind
         params = {"m": float(args.mass), "n": 0.001027}
         desc = f"{'demo' if demo else 'cosim'} {sc.name}"
-        if getattr(args, "local", False):
+        if args.local:
             with tqdm(total=steps, desc=desc + " (local)", unit="step", disable=args.no_progress) as bar:
                 res = run_local(sc, kind, fmu=fmu, plant_mass=float(args.mass), steps=steps, progress=bar.update,
                                 progress_every=20)
@@ -120,7 +151,7 @@ def run(args, *, scenario_name: str, demo: bool = False) -> int:
             t0 = time.perf_counter()
             monitor = Monitor(sc, kind)
             client, sp = connect_or_start(sc.name, args.connect, name=args.service_name, filter_kind=kind,
-                                          listen=_listen(args), meanwhile=lambda: monitor.warm(steps + 1))
+                                          listen=args.listen, meanwhile=lambda: monitor.warm(steps + 1))
             startup_s = time.perf_counter() - t0
             if not args.no_progress:
                 how = f"started (pid {sp.proc.pid}) on {sp.listen}" if sp else f"reached at {', '.join(args.connect)}"
@@ -163,24 +194,24 @@ def run(args, *, scenario_name: str, demo: bool = False) -> int:
 
 
 def cmd_cosim(args) -> int:
-    return run(args, scenario_name=args.scenario)
+    try:
+        opts = options_from_args(args)
+    except flags.ConfigError as exc:
+        print(f"rta-service cosim: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    return main(opts)
 
 
-def cmd_demo(args) -> int:
-    return run(args, scenario_name="inspection", demo=True)
-
-
-def _common(p, out_default: str, steps_help: str):
+def add_run_flags(p, out_default: str, steps_help: str) -> None:
+    """The flags ``cosim`` and ``demo`` share."""
     p.add_argument("--out", default=out_default, help=f"output folder (default {out_default})")
     p.add_argument("--fmu", default=None, help="plant FMU (default: the bundled CWH FMU, built if needed)")
     p.add_argument("--steps", type=int, default=None, help=steps_help)
     p.add_argument("--mass", type=float, default=12.0, help="the plant FMU's mass m [kg] (default 12, the model's)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="use a service already answering here (default: start one)")
-    p.add_argument("--listen", default=None, metavar="ENDPOINT",
-                   help="listen endpoint of the started service (default: a free tcp/127.0.0.1 port)")
+    flags.add_zenoh(p, listen_help="listen endpoint of the started service (default: a free tcp/127.0.0.1 port)",
+                    connect_help="use a service already answering here (default: start one)")
     p.add_argument("--port", type=int, default=None, help="shorthand for --listen tcp/127.0.0.1:PORT")
-    p.add_argument("--service-name", dest="service_name", default="rta", help="service name (rta/<name>/...)")
+    flags.add_service_name(p)
     p.add_argument("--no-progress", dest="no_progress", action="store_true", help="no progress bar or status lines")
 
 
@@ -189,18 +220,9 @@ def add_commands(subparsers) -> None:
         "cosim", help="co-simulation: FMU plant, decisions over the RTA service",
         description="The plant FMU is the truth model; primary and plant run here; every filter decision goes "
                     "through the Zenoh RTA service (started as a subprocess unless one answers at --connect).")
-    p.add_argument("--scenario", default="docking-3d", choices=COSIM_SCENARIOS, help="zoo scenario (default docking-3d)")
-    _common(p, "rta-cosim-out", "number of steps (default: the scenario's)")
-    p.add_argument("--rta", default="explicit_asif", choices=KIND_CHOICES,
-                   help="filter kind (the service's --filter-kind; default explicit_asif)")
+    flags.add_scenario(p, tag=FMU_TAG, default="docking-3d", help_extra=" whose plant is the bundled CWH FMU")
+    add_run_flags(p, "rta-cosim-out", "number of steps (default: the scenario's)")
+    flags.add_filter_kind(p, help_extra="; the started service's --filter-kind")
     p.add_argument("--local", action="store_true",
                    help="filters in this process instead of the service (implicit kinds roll out on the FMU)")
     p.set_defaults(func=cmd_cosim)
-
-    d = subparsers.add_parser(
-        "demo", help="the 5-deputy inspection: 5 FMU plants, every decision over Zenoh (no arguments needed)",
-        description="Builds the CWH FMU if needed, starts the RTA service (peer mode, subprocess), runs the 5-deputy "
-                    "inspection with one FMU plant per deputy and one service request per deputy per step, "
-                    "prints the summary and writes summary.json, trajectory.npz and figures.")
-    _common(d, "rta-demo-out", "number of steps (default 2000)")
-    d.set_defaults(func=cmd_demo, rta="explicit_asif", local=False)

@@ -10,7 +10,8 @@ import signal
 import sys
 import threading
 
-from rta_service.service.config import DEFAULT_LISTEN, ConfigError, ServiceConfig, check_endpoint, check_service_name
+from rta_service import flags
+from rta_service.service.config import DEFAULT_LISTEN, ConfigError, ServiceConfig
 
 
 def _install_signals(stop: threading.Event) -> None:
@@ -21,17 +22,6 @@ def _install_signals(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-def _endpoints(key: str, eps: list[str] | None) -> list[str] | None:
-    if eps is None:
-        return None
-    out = []
-    for e in eps:
-        for part in e.split(","):
-            if part.strip():
-                out.append(check_endpoint(key, part.strip()))
-    return out
-
-
 def build_config(args) -> ServiceConfig:
     from rta_service.service import config as C
 
@@ -40,8 +30,8 @@ def build_config(args) -> ServiceConfig:
         cfg.scenario = args.scenario
     if cfg.scenario is None:
         raise ConfigError("scenario", "no scenario: give --scenario or [scenario] name/factory in the config")
-    if args.name:
-        cfg.name = check_service_name("--name", args.name)
+    if args.service_name is not None:
+        cfg.name = flags.service_name("--service-name", args.service_name)
     if args.filter_kind:
         cfg.filter_kind = args.filter_kind
     if args.agents:
@@ -59,12 +49,12 @@ def build_config(args) -> ServiceConfig:
         if not sep or not part or not secs > 0 or secs == float("inf"):
             raise ConfigError("--part-deadline", f"must be PART=SECONDS with SECONDS > 0, got {item!r}")
         cfg.part_deadlines[part] = secs
-    if args.mode:
-        cfg.zenoh.mode = args.mode
-    listen = _endpoints("--listen", args.listen)
+    if args.zenoh_mode:
+        cfg.zenoh.mode = args.zenoh_mode
+    listen = flags.endpoints("--listen", args.listen)
     if listen is not None:
         cfg.zenoh.listen = listen
-    connect = _endpoints("--connect", args.connect)
+    connect = flags.endpoints("--connect", args.connect)
     if connect is not None:
         cfg.zenoh.connect = connect
     if args.no_listen:
@@ -79,10 +69,20 @@ def build_config(args) -> ServiceConfig:
 def cmd_serve(args) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.WARNING), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    stop = threading.Event()
-    _install_signals(stop)
     try:
         cfg = build_config(args)
+    except ConfigError as exc:
+        print(f"rta-service serve: {exc}", file=sys.stderr)
+        return 2
+    return main(cfg)
+
+
+def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
+    """Serve ``cfg`` until ``stop`` is set (default: until SIGINT/SIGTERM). Returns the exit status."""
+    if stop is None:
+        stop = threading.Event()
+        _install_signals(stop)
+    try:
         from rta_service.service.scenario import ScenarioError, load_scenario
 
         try:
@@ -112,16 +112,24 @@ def cmd_serve(args) -> int:
 
 
 def cmd_router(args) -> int:
-    from rta_service.service.router import DEFAULT_ROUTER_LISTEN, run_router
+    from rta_service.service.router import DEFAULT_ROUTER_LISTEN
 
-    stop = threading.Event()
-    _install_signals(stop)
     try:
-        listen = _endpoints("--listen", args.listen) or [DEFAULT_ROUTER_LISTEN]
-        connect = _endpoints("--connect", args.connect) or []
+        listen = flags.endpoints("--listen", args.listen) or [DEFAULT_ROUTER_LISTEN]
+        connect = flags.endpoints("--connect", args.connect) or []
     except ConfigError as exc:
         print(f"rta-service router: {exc}", file=sys.stderr)
         return 2
+    return router_main(listen, connect)
+
+
+def router_main(listen: list[str], connect: list[str], stop: threading.Event | None = None) -> int:
+    """Route on ``listen`` (and to ``connect``) until ``stop`` is set (default: until SIGINT/SIGTERM)."""
+    from rta_service.service.router import run_router
+
+    if stop is None:
+        stop = threading.Event()
+        _install_signals(stop)
     try:
         run_router(listen, connect, stop)
     except Exception as exc:  # noqa: BLE001
@@ -133,25 +141,22 @@ def cmd_router(args) -> int:
 def add_commands(subparsers) -> None:
     p = subparsers.add_parser("serve", help="serve RTA filters over Zenoh",
                               description="Serve one safety filter per agent of a scenario over Zenoh (protocol: docs/protocol.md).")
-    p.add_argument("--scenario", help="zoo scenario name, or 'package.module:function' returning a scenario")
+    p.add_argument("--scenario", help="registered scenario name, or 'package.module:function' returning a scenario")
     p.add_argument("--config", help="TOML config file (see rta_service/service/config.py)")
-    p.add_argument("--name", help="service name, the <svc> in rta/<svc>/... (default rta)")
-    p.add_argument("--filter-kind", dest="filter_kind", help="filter kind passed to Scenario.make_filter (default explicit_asif)")
+    flags.add_service_name(p)
+    flags.add_filter_kind(p, default=None, registered_only=False)
     p.add_argument("--agents", help="comma-separated subset of the scenario's agents to serve")
     p.add_argument("--deadline", type=float, help="state deadline in seconds for the streaming watchdog (all agents)")
     p.add_argument("--part-deadline", dest="part_deadline", action="append", metavar="PART=SECONDS",
                    help="deadline of one state part (an agent's slice, or 'shared') used by every decision (repeatable)")
     p.add_argument("--watchdog-period", dest="watchdog_period", type=float, help="watchdog check period in seconds")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help=f"Zenoh listen endpoint (repeatable or comma-separated; default {DEFAULT_LISTEN})")
-    p.add_argument("--no-listen", dest="no_listen", action="store_true", help="listen on nothing (connect only)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh peer/router endpoint to connect to (repeatable)")
-    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (default peer; client needs --connect to a router)")
+    flags.add_zenoh(p, listen_help=f"Zenoh listen endpoint (default {DEFAULT_LISTEN})",
+                    connect_help="Zenoh peer/router endpoint to connect to", mode=True, no_listen=True)
     p.add_argument("--no-warmup", dest="no_warmup", action="store_true", help="skip compiling the filters at start-up")
     p.add_argument("--log-level", dest="log_level", default="warning")
     p.set_defaults(func=cmd_serve)
 
     r = subparsers.add_parser("router", help="run a Zenoh router in this Python process")
-    r.add_argument("--listen", action="append", metavar="ENDPOINT", help="listen endpoint (repeatable; default tcp/127.0.0.1:7446)")
-    r.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers to connect to (repeatable)")
+    flags.add_zenoh(r, listen_help="listen endpoint (default tcp/127.0.0.1:7446)",
+                    connect_help="other routers to connect to")
     r.set_defaults(func=cmd_router)

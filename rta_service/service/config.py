@@ -236,6 +236,10 @@ def check_against_scenario(cfg: ServiceConfig, scenario) -> list[str]:
     for i, a in enumerate(agents):
         if a not in known:
             raise ConfigError(f"agents.names[{i}]", f"unknown agent {a!r} (scenario {scenario.name!r} has {', '.join(known)})")
+    kinds = getattr(scenario, "kinds", None)  # a zoo scenario's: the registered kinds (rta_service.registry)
+    if kinds is not None and cfg.filter_kind not in kinds:
+        raise ConfigError("filter.kind", f"scenario {scenario.name!r} offers filter kinds {', '.join(kinds)}, "
+                                         f"not {cfg.filter_kind!r}")
     for a in cfg.deadlines:
         if a not in agents:
             raise ConfigError(f"agents.deadlines.{a}", f"unknown agent {a!r}")

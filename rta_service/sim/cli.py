@@ -1,40 +1,86 @@
-"""``rta-service simulate`` and ``rta-service verify``."""
+"""``rta-service simulate`` and ``rta-service verify``: argparse builds :class:`RunOptions`; ``main_simulate`` and
+``main_verify`` run them."""
 
 from __future__ import annotations
 
 import json
+import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-SCENARIO_CHOICES = ("inspection", "docking-2d", "docking-3d", "integrator")
-KIND_CHOICES = ("explicit_asif", "explicit_simplex", "implicit_asif", "implicit_simplex")
+from rta_service import flags, registry
+from rta_service.flags import DEFAULT_FILTER_KIND
+
+# the scenario options these commands can set; which ones a scenario takes is in its registry entry
+SCENARIO_FLAGS = ("deputies", "hocbf", "dim", "margin")
 
 
-def _scenario(args):
+@dataclass
+class RunOptions:
+    """What ``simulate`` and ``verify`` run, apart from argparse."""
+
+    scenario: str
+    out: Path
+    filter_kind: str = DEFAULT_FILTER_KIND
+    scenario_options: dict = field(default_factory=dict)
+    steps: int | None = None
+    seed: int = 0
+    mode: str = "scan"  # simulate: scan, loop or loop-team
+    samples: int = 1000  # verify
+    batch: int = 100  # verify
+
+
+def scenario_options(name: str, given: dict) -> dict:
+    """The registry entry's command-line defaults, overridden by the options the user set (each one it takes)."""
+    entry = registry.scenario_entry(name)
+    given = {k: v for k, v in given.items() if v is not None}
+    entry.check_settable(given)
+    return {**{k: v for k, v in entry.parameters.items() if v is not None}, **given}
+
+
+def options_from_args(args) -> RunOptions:
+    opts = RunOptions(scenario=args.scenario, out=Path(args.out), filter_kind=args.filter_kind, steps=args.steps,
+                      seed=args.seed,
+                      scenario_options=scenario_options(args.scenario, {k: getattr(args, k) for k in SCENARIO_FLAGS}))
+    for k in ("mode", "samples", "batch"):
+        if hasattr(args, k):
+            setattr(opts, k, getattr(args, k))
+    return opts
+
+
+def _scenario(opts: RunOptions):
     from rta_service.zoo import get_scenario
 
-    opts = {}
-    if args.scenario == "inspection":
-        opts = {"deputies": args.deputies, "hocbf": args.hocbf}
-        if args.margin is not None:
-            opts["margin"] = args.margin
-    elif args.scenario == "integrator":
-        opts = {"dim": args.dim}
-    return get_scenario(args.scenario, **opts)
+    return get_scenario(opts.scenario, **opts.scenario_options)
 
 
 def _common(p):
-    p.add_argument("scenario", choices=SCENARIO_CHOICES)
+    flags.add_scenario(p, positional=True)
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--deputies", type=int, default=5, help="inspection: number of deputies (default 5)")
-    p.add_argument("--hocbf", action="store_true", help="inspection: HOCBF chief-collision constraint")
-    p.add_argument("--dim", type=int, default=2, choices=(1, 2, 3), help="integrator: dimension (default 2)")
-    p.add_argument("--rta", default="explicit_asif", choices=KIND_CHOICES, help="RTA kind (default explicit_asif)")
+    p.add_argument("--deputies", type=int, default=None, help="inspection: number of deputies (default 5)")
+    p.add_argument("--hocbf", action="store_true", default=None, help="inspection: HOCBF chief-collision constraint")
+    p.add_argument("--dim", type=int, default=None, choices=(1, 2, 3), help="integrator: dimension (default 2)")
+    flags.add_filter_kind(p)
     p.add_argument("--steps", type=int, default=None, help="number of steps (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--margin", type=float, default=None,
                    help="inspection: extra constant tightening of the explicit h (default 0: the reference h; sampled-data safety comes from the rows, see docs/zoo.md)")
+
+
+def _command(main):
+    """The argparse entry of ``main(options)``: a scenario option the scenario does not take is a usage error (2)."""
+
+    def run(args) -> int:
+        try:
+            opts = options_from_args(args)
+        except ValueError as exc:
+            print(f"rta-service {args.command}: {exc}", file=sys.stderr)
+            return 2
+        return main(opts)
+
+    return run
 
 
 def add_commands(sub) -> None:
@@ -42,15 +88,15 @@ def add_commands(sub) -> None:
     _common(p)
     p.add_argument("--mode", choices=("scan", "loop", "loop-team"), default="scan",
                    help="jitted lax.scan, a Python loop over per-agent rta.filter calls, or over one TeamFilter call per step")
-    p.set_defaults(func=cmd_simulate)
+    p.set_defaults(func=_command(main_simulate))
     p = sub.add_parser("verify", help="random safe initial conditions, all episodes vmapped: violations and margins")
     _common(p)
     p.add_argument("--samples", type=int, default=1000)
     p.add_argument("--batch", type=int, default=100, help="episodes per vmapped batch")
-    p.set_defaults(func=cmd_verify)
+    p.set_defaults(func=_command(main_verify))
 
 
-def cmd_simulate(args) -> int:
+def main_simulate(args: RunOptions) -> int:
     from tqdm import tqdm
 
     from rta_service.sim import simulate
@@ -58,13 +104,14 @@ def cmd_simulate(args) -> int:
 
     sc = _scenario(args)
     steps = sc.steps if args.steps is None else args.steps
-    out = Path(args.out)
+    out = args.out
     out.mkdir(parents=True, exist_ok=True)
     with tqdm(total=steps, desc=f"simulate {sc.name} ({args.mode})", unit="step") as bar:
         kw = {"chunks": 10} if args.mode == "scan" else {}
-        res = simulate(sc, mode=args.mode, kind=args.rta, steps=steps, progress=bar.update, **kw)
+        res = simulate(sc, mode=args.mode, kind=args.filter_kind, steps=steps, progress=bar.update, **kw)
     summary = res.summary()
-    summary["hocbf"] = bool(args.hocbf) if sc.name == "inspection" else False
+    hocbf = bool(args.scenario_options.get("hocbf", False))
+    summary["hocbf"] = hocbf
     summary["seed"] = args.seed
     if sc.name == "inspection":
         N = len(sc.agents)
@@ -74,7 +121,7 @@ def cmd_simulate(args) -> int:
         out / "trajectory.npz", t=res.t, x=res.xs, u=res.us, u_des=res.u_des, intervening=res.intervening,
         h=res.h, phi=res.phi, status=res.status, constraint_names=np.array(res.names), agents=np.array(res.agents),
     )
-    figs = write_figures(res, out / "figures", hocbf=args.hocbf)
+    figs = write_figures(res, out / "figures", hocbf=hocbf)
     summary["figures"] = [str(f.relative_to(out)) for f in figs]
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps({k: summary[k] for k in ("scenario", "steps", "interventions", "violations", "compile_s", "run_s")}))
@@ -97,12 +144,13 @@ def sample_safe(sc, kind: str, count: int, seed: int) -> tuple[np.ndarray, int]:
         h, phi = vals(jnp.asarray(cand), P)
         ok = np.all(np.asarray(h) >= 0, axis=(1, 2)) & np.all(np.asarray(phi) >= 0, axis=(1, 2))
         keep.append(cand[ok])
-        if tried > 1000 * count:
-            raise RuntimeError("rejection sampling found too few safe initial states")
+        found = sum(len(k) for k in keep)
+        if found < count and tried >= max(1000 * count, 100_000):  # small counts still get a fair search
+            raise RuntimeError(f"rejection sampling found {found} safe initial states of {count} in {tried} candidates")
     return np.concatenate(keep)[:count], tried
 
 
-def cmd_verify(args) -> int:
+def main_verify(args: RunOptions) -> int:
     from tqdm import tqdm
 
     from rta_service.sim import simulate_batch
@@ -110,18 +158,18 @@ def cmd_verify(args) -> int:
 
     sc = _scenario(args)
     steps = args.steps if args.steps is not None else sc.steps
-    out = Path(args.out)
+    out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    x0s, tried = sample_safe(sc, args.rta, args.samples, args.seed)
+    x0s, tried = sample_safe(sc, args.filter_kind, args.samples, args.seed)
     with tqdm(total=args.samples, desc=f"verify {sc.name}", unit="episode") as bar:
-        st = simulate_batch(sc, x0s, kind=args.rta, steps=steps, batch=args.batch, progress=bar.update)
+        st = simulate_batch(sc, x0s, kind=args.filter_kind, steps=steps, batch=args.batch, progress=bar.update)
     names = st["names"]
     worst = st["min_phi"].min(axis=1)
     e = int(np.argmin(worst))
     k = int(np.argmin(st["min_phi"][e]))
     agent_steps = steps * len(sc.agents)
     report = {
-        "scenario": sc.name, "rta": args.rta, "samples": args.samples, "candidates_tried": tried, "steps": steps,
+        "scenario": sc.name, "filter_kind": args.filter_kind, "samples": args.samples, "candidates_tried": tried, "steps": steps,
         "deputies": len(sc.agents), "seed": args.seed,
         "violations": int(st["violations"].sum()), "episodes_with_violations": int((st["violations"] > 0).sum()),
         "fallbacks": int(st["fallbacks"].sum()),

@@ -438,6 +438,6 @@ def docking(dim: int = 3, steps: int = 1500, x0=None, margin: float = 0.05) -> S
         name=f"docking-{dim}d", agents=["deputy"], state_dim=2 * dim, control_dim=dim,
         agent_slices={"deputy": slice(0, 2 * dim)}, shared_slice=slice(2 * dim, 2 * dim), dt=1.0,
         x0=np.asarray(x0, np.float64), A=A, B=B, c=np.zeros(2 * dim), primary_fn=primary,
-        filter_factory=standard_factory(system, explicit, implicit, backup, backup_window=60, dt=1.0),
+        filter_factory=standard_factory(system, explicit, implicit, backup, backup_window=60),
         agent_params=[None], steps=steps, options={"dim": dim}, sampler=sampler,
     )

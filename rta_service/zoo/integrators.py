@@ -67,6 +67,6 @@ def integrator(dim: int = 1, steps: int = 200, x0=None) -> Scenario:
         agent_slices={"agent": slice(0, 2 * dim)}, shared_slice=slice(2 * dim, 2 * dim), dt=0.1,
         x0=np.zeros(2 * dim) if x0 is None else np.asarray(x0, np.float64), A=system.A, B=system.B,
         c=np.zeros(2 * dim), primary_fn=primary,
-        filter_factory=standard_factory(system, explicit, implicit, backup, backup_window=60, dt=0.1),
+        filter_factory=standard_factory(system, explicit, implicit, backup, backup_window=60),
         agent_params=[None], steps=steps, options={"dim": dim}, sampler=sampler,
     )

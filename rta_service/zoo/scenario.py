@@ -18,8 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import rta_service as rta
-
-KINDS = ("explicit_asif", "explicit_simplex", "implicit_asif", "implicit_simplex")
+from rta_service import registry
 
 
 def sroot(z):
@@ -57,12 +56,14 @@ class Scenario:
     filter_factory: Callable
     agent_params: list[Any]
     steps: int = 1000
-    kinds: tuple[str, ...] = KINDS
+    kinds: tuple[str, ...] | None = None  # None: every kind registered when the scenario is built
     options: dict = field(default_factory=dict)
     sampler: Callable | None = None  # sampler(rng, count) -> (count, n) candidate initial states
     _plant: Any = field(default=None, repr=False)
 
     def __post_init__(self):
+        if self.kinds is None:
+            self.kinds = registry.filter_kinds()
         # exact ZOH, cached per dt; the constant drift rides along as an input held at 1
         self._plant = rta.LinearSystem(self.A, np.column_stack([self.B, self.c]))
         self.Ad, self.Bd, self.cd = self._zoh(self.dt)
@@ -164,20 +165,12 @@ def _option_key(v):
     return (type(v), v)
 
 
-def standard_factory(system, explicit, implicit, backup, backup_window: int, dt: float):
-    """The four RTA kinds over one system: explicit ones use the control-invariant
-    constraints ``explicit``, implicit ones the allowable-set constraints ``implicit``."""
+def standard_factory(system, explicit, implicit, backup, backup_window: int):
+    """Every registered filter kind over one system (:mod:`rta_service.registry`): explicit kinds use the
+    control-invariant constraints ``explicit``, implicit ones the allowable-set constraints ``implicit``."""
+    recipe = registry.FilterRecipe(system, tuple(explicit), tuple(implicit), backup, backup_window)
 
     def make(kind, params, **opts):
-        if kind == "explicit_asif":
-            return rta.ExplicitASIF(system, explicit, backup=backup, **opts)
-        if kind == "explicit_simplex":
-            return rta.ExplicitSimplex(system, explicit, backup, **opts)
-        opts.setdefault("backup_window", backup_window)
-        if kind == "implicit_asif":
-            return rta.ImplicitASIF(system, implicit, backup, **opts)
-        if kind == "implicit_simplex":
-            return rta.ImplicitSimplex(system, implicit, backup, **opts)
-        raise ValueError(f"unknown filter kind {kind!r}; kinds: {list(KINDS)}")
+        return registry.build_filter(kind, recipe, **opts)
 
     return make

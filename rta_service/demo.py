@@ -1,0 +1,37 @@
+"""``rta-service demo``: the project's main job on embedded defaults, with no argument needed.
+
+The paper's 5-deputy inspection as a co-simulation: the bundled CWH FMU
+(built if needed) is each deputy's plant, an RTA service is started in peer
+mode on a free loopback port, and every filter decision (one per deputy per
+step, 2000 steps) is a request to it over Zenoh. It is ``cosim`` with the
+scenario, filter kind and mode fixed (:func:`rta_service.cosim.cli.main`).
+"""
+
+from __future__ import annotations
+
+import sys
+
+from rta_service import flags
+from rta_service.cosim.cli import EXIT_ERROR, add_run_flags, main, options_from_args
+
+SCENARIO = "inspection"
+FILTER_KIND = "explicit_asif"
+
+
+def cmd_demo(args) -> int:
+    try:
+        opts = options_from_args(args, scenario=SCENARIO, filter_kind=FILTER_KIND, local=False, demo=True)
+    except flags.ConfigError as exc:
+        print(f"rta-service demo: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    return main(opts)
+
+
+def add_commands(subparsers) -> None:
+    d = subparsers.add_parser(
+        "demo", help="the 5-deputy inspection: 5 FMU plants, every decision over Zenoh (no arguments needed)",
+        description="Builds the CWH FMU if needed, starts the RTA service (peer mode, subprocess), runs the 5-deputy "
+                    "inspection with one FMU plant per deputy and one service request per deputy per step, "
+                    "prints the summary and writes summary.json, trajectory.npz and figures.")
+    add_run_flags(d, "rta-demo-out", "number of steps (default 2000)")
+    d.set_defaults(func=cmd_demo)
