@@ -116,7 +116,7 @@ def main() -> int:
         echo_main(a.echo, a.echo_size)
         return 0
 
-    from rta_service.client import RTAClient
+    from rta_service.service.client import RTAClient
     from rta_service.service import protocol as P
 
     spec, sc = load_scenario(a.scenario)

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from rta_service.client import RTAClient, RTARequestError, RTATimeout, RTAUnavailable
+from rta_service.service.client import RTAClient, RTARequestError, RTATimeout, RTAUnavailable
 from rta_service.service import protocol as P
 from rta_service.service.demo import FAULT_TRIGGER, make_scenario
 
@@ -119,7 +119,7 @@ def asif_service(logdir):
 def demo_service(logdir):
     """The numpy demo filter (latching, fault injection), service name 'demo', short deadline."""
     port = free_port()
-    proc = serve(logdir, port, "--name", "demo", "--filter-kind", "demo", "--deadline", "0.3",
+    proc = serve(logdir, port, "--service-name", "demo", "--filter-kind", "demo", "--deadline", "0.3",
                  "--watchdog-period", "0.05")
     client = RTAClient(connect=[ep(port)], service="demo", timeout=2.0)
     try:
@@ -384,7 +384,7 @@ def test_streaming_checks_every_part_against_its_deadline(logdir, tmp_path):
     cfg = tmp_path / "parts.toml"
     cfg.write_text("[agents]\ndeadline = 0.3\npart_deadlines = { agent3 = 30.0 }\n")
     port = free_port()
-    proc = serve(logdir, port, "--name", "parts", "--filter-kind", "demo", "--config", str(cfg),
+    proc = serve(logdir, port, "--service-name", "parts", "--filter-kind", "demo", "--config", str(cfg),
                  "--watchdog-period", "0.05")
     try:
         with RTAClient(connect=[ep(port)], service="parts", timeout=2.0) as c:
@@ -498,7 +498,7 @@ def test_failover_between_replicas_through_router(logdir):
     try:
         router.wait_line("READY", 30)
         for _ in range(2):
-            replicas.append(Proc(["serve", "--scenario", DEMO, "--filter-kind", "demo", "--mode", "client",
+            replicas.append(Proc(["serve", "--scenario", DEMO, "--filter-kind", "demo", "--zenoh-mode", "client",
                                   "--connect", ep(rport)], logdir))
         for p in replicas:
             p.wait_line("READY")
@@ -535,7 +535,7 @@ def test_failover_between_replicas_through_router(logdir):
 # ---------------------------------------------------------------- CLI lifecycle
 def test_sigterm_withdraws_token_and_exits_cleanly(logdir):
     port = free_port()
-    proc = serve(logdir, port, "--filter-kind", "demo", "--name", "bye")
+    proc = serve(logdir, port, "--filter-kind", "demo", "--service-name", "bye")
     with RTAClient(connect=[ep(port)], service="bye", timeout=1.0) as c:
         c.wait_ready(READY_TIMEOUT)
         assert c.alive

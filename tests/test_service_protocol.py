@@ -1,4 +1,4 @@
-"""Pure tests of the service's protocol, config and stream assembly (no Zenoh)."""
+"""Pure tests of the service's protocol, config, keys, stream assembly and host (no Zenoh session)."""
 
 import math
 
@@ -198,37 +198,37 @@ def test_fail_safe_commands_are_clipped_to_the_filter_bounds():
     import numpy as np
 
     from rta_service.service.config import ServiceConfig
-    from rta_service.service.server import RTAServer
+    from rta_service.service.host import ServiceHost
     from rta_service.zoo import get_scenario
 
     sc = get_scenario("docking-2d")
     sc.fail_safe = lambda agent, x: np.full(sc.control_dim, 5.0)
-    server = RTAServer(sc, ServiceConfig(scenario="docking-2d", warmup=False))  # no Zenoh session yet
+    host = ServiceHost(sc, ServiceConfig(scenario="docking-2d", warmup=False))  # no transport
     agent = sc.agents[0]
-    u = server._fail_safe_u(agent, sc.initial_state())
+    u = host.fail_safe_u(agent, sc.initial_state())
     np.testing.assert_array_equal(u, np.ones(sc.control_dim))  # |u| ≤ 1 N
     sc.fail_safe = lambda agent, x: np.full(sc.control_dim, np.nan)  # broken: zero, still in bounds
-    np.testing.assert_array_equal(server._fail_safe_u(agent, sc.initial_state()), np.zeros(sc.control_dim))
+    np.testing.assert_array_equal(host.fail_safe_u(agent, sc.initial_state()), np.zeros(sc.control_dim))
 
 
 def test_internal_error_reply_uses_the_agents_backup_action():
     # the filter raises unexpectedly: the reply is the agent's backup action at x (docking's
     # stop controller), not the scenario's zero fail-safe, and within the bounds
     from rta_service.service.config import ServiceConfig
-    from rta_service.service.server import RTAServer
+    from rta_service.service.host import ServiceHost
     from rta_service.zoo import cwh, get_scenario
 
     sc = get_scenario("docking-2d")
-    server = RTAServer(sc, ServiceConfig(scenario="docking-2d", warmup=False))
+    host = ServiceHost(sc, ServiceConfig(scenario="docking-2d", warmup=False))
     agent = sc.agents[0]
-    rt = server.agents[agent]
+    rt = host.agents[agent]
 
     def broken(*a, **k):
         raise RuntimeError("injected")
 
     rt.rta.filter = broken
     x = np.array([300.0, -200.0, 0.8, -0.5])
-    ok, body, enc = server.handle_filter(agent, P.dumps(P.filter_request(0, 0.0, x, [0.3, 0.3], 1.0)), P.JSON)
+    ok, body, enc = host.handle_filter(agent, P.dumps(P.filter_request(0, 0.0, x, [0.3, 0.3], 1.0)), P.JSON)
     reply = P.loads(body, enc)
     assert ok and reply["fallback"] == P.FALLBACK_INTERNAL and reply["status"] == P.STATUS_FAIL_SAFE
     A, _ = cwh.cwh_matrices(2)
@@ -240,12 +240,12 @@ def test_internal_error_reply_uses_the_agents_backup_action():
     from rta_service.filters.base import MODE_BACKUP
 
     rt.rta.fallback_action = lambda *a, **k: (np.full(2, np.nan), None, MODE_BACKUP)
-    ok, body, enc = server.handle_filter(agent, P.dumps(P.filter_request(1, 1.0, x, [0.3, 0.3], 1.0)), P.JSON)
+    ok, body, enc = host.handle_filter(agent, P.dumps(P.filter_request(1, 1.0, x, [0.3, 0.3], 1.0)), P.JSON)
     reply = P.loads(body, enc)
     assert ok and reply["fallback"] == P.FALLBACK_INTERNAL
     np.testing.assert_array_equal(reply["u"], np.zeros(2))
     rt.rta.fallback_action = broken
-    ok, body, enc = server.handle_filter(agent, P.dumps(P.filter_request(2, 2.0, x, [0.3, 0.3], 1.0)), P.JSON)
+    ok, body, enc = host.handle_filter(agent, P.dumps(P.filter_request(2, 2.0, x, [0.3, 0.3], 1.0)), P.JSON)
     reply = P.loads(body, enc)
     assert ok and reply["fallback"] == P.FALLBACK_INTERNAL
     np.testing.assert_array_equal(reply["u"], np.zeros(2))
@@ -253,7 +253,7 @@ def test_internal_error_reply_uses_the_agents_backup_action():
 
 def test_cosim_client_side_fail_safe_is_clipped_to_the_bounds():
     # every request fails: the loop applies the scenario's fail-safe, clipped to |u| <= 1
-    from rta_service.client import RTATimeout
+    from rta_service.service.client import RTATimeout
     from rta_service.cosim.runner import run_service
     from rta_service.zoo import get_scenario
 
@@ -295,3 +295,142 @@ def test_scenario_filter_cache_is_not_reused_for_a_freed_options_object():
         assert float(np.asarray(f.fail_safe)[0]) == pytest.approx(0.01 * (i + 1)), i
         del fs, f
         gc.collect()
+
+
+# ---------------------------------------------------------------- keys
+def test_every_key_is_built_and_parsed_in_keyexpr():
+    from rta_service.service.keyexpr import ANY_AGENT, ServiceKeys, agent_of, reset_agents
+
+    k = ServiceKeys("svc")
+    assert k.prefix == "rta/svc" and k.status == "rta/svc/status" and k.alive == "rta/svc/alive"
+    assert k.reset == "rta/svc/reset" and k.agent_reset("a1") == "rta/svc/a1/reset"
+    assert [f("a1") for f in (k.filter, k.state, k.desired, k.safe, k.error)] == [
+        "rta/svc/a1/filter", "rta/svc/a1/state", "rta/svc/a1/desired", "rta/svc/a1/safe", "rta/svc/a1/error"]
+    assert k.filter(ANY_AGENT) == "rta/svc/*/filter"
+    assert agent_of(k.desired("a1")) == "a1" and agent_of(k.filter(ANY_AGENT)) == "*"
+    assert reset_agents(k.agent_reset("a1")) == ["a1"] and reset_agents(k.reset) is None
+
+
+# ---------------------------------------------------------------- the host, driven without any transport
+class RecordingOutlet:
+    """A transport's outlet that keeps what the host publishes on its own."""
+
+    def __init__(self):
+        self.safe, self.errors = [], []
+
+    def publish_safe(self, agent, body, encoding):
+        self.safe.append((agent, P.loads(body, encoding)))
+        return True
+
+    def publish_error(self, agent, body):
+        self.errors.append((agent, P.parse_error(body)))
+
+    def instance_id(self):
+        return "test-instance"
+
+
+def demo_host(**cfg):
+    from rta_service.service.config import ServiceConfig
+    from rta_service.service.demo import make_scenario
+    from rta_service.service.host import ServiceHost
+
+    sc = make_scenario()
+    return sc, ServiceHost(sc, ServiceConfig(scenario="demo", filter_kind="demo", warmup=False, **cfg))
+
+
+def test_host_module_imports_no_transport():
+    import subprocess
+    import sys
+
+    code = ("import sys, rta_service.service.host, rta_service.service.keyexpr; "
+            "assert not [m for m in sys.modules if 'zenoh' in m], 'zenoh imported'")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
+    assert r.returncode == 0, r.stderr
+
+
+def test_host_decides_a_filter_request():
+    sc, host = demo_host()
+    x = sc.initial_state()
+    x[0] = 9.9  # 0.1 from the wall: ux <= alpha*h = 0.2
+    for enc in P.ENCODINGS:
+        host.reset()
+        body = P.encode_filter_request(0, 0.0, x, [1.0, 0.0], sc.dt, enc)
+        ok, out, got_enc = host.handle_filter("agent1", body, enc)
+        reply = P.loads(out, got_enc)
+        assert ok and got_enc == enc and set(reply) == set(P.REPLY_FIELDS)
+        assert reply["intervening"] and reply["u"][0] == pytest.approx(0.2) and reply["status"] == "ok"
+        # an identical retry is answered again (the same reply), not filtered twice
+        again = P.loads(host.handle_filter("agent1", body, enc)[1], enc)
+        assert again == reply
+    assert host.agents["agent1"].requests == len(P.ENCODINGS)
+    ok, out, _ = host.handle_filter("agent1", P.encode_filter_request(0, 1.0, x, [0.0, 0.0], sc.dt), None)
+    assert not ok and P.parse_error(out)[0] == P.E_SEQ
+    ok, out, _ = host.handle_filter("agent1", P.encode_filter_request(1, -1.0, x, [0.0, 0.0], sc.dt), None)
+    assert not ok and P.parse_error(out)[0] == P.E_TIME
+
+
+def test_host_answers_malformed_requests_and_unknown_agents_with_error_codes():
+    sc, host = demo_host()
+    cases = [("agent1", b"{nope", None, P.E_DECODE), ("agent1", b"[1]", None, P.E_NOT_OBJECT),
+             ("agent1", P.dumps(P.filter_request(0, 0.0, sc.initial_state()[:3], [0.0, 0.0], sc.dt)), None, P.E_LENGTH),
+             ("agent1", b"{}", "application/xml", P.E_ENCODING),
+             ("deputy9", P.dumps(P.filter_request(0, 0.0, sc.initial_state(), [0.0, 0.0], sc.dt)), None, P.E_UNKNOWN_AGENT)]
+    for agent, body, enc, code in cases:
+        ok, out, out_enc = host.handle_filter(agent, body, enc)
+        assert not ok and P.parse_error(out, out_enc)[0] == code, (agent, body, code)
+    st = host.status()  # an unreadable encoding is refused before the agent is looked up: a service error
+    assert st["counters"]["agent1"]["errors"] == 3 and st["counters"]["agent1"]["error_codes"] == {
+        P.E_DECODE: 1, P.E_NOT_OBJECT: 1, P.E_LENGTH: 1}
+    assert st["service_errors"] == {P.E_ENCODING: 1, P.E_UNKNOWN_AGENT: 1}
+    assert st["instance"]["zid"] is None  # no transport attached
+    # the reset and status replies a transport sends back
+    ok, out = host.handle_reset(["deputy9"])
+    assert not ok and P.parse_error(out)[0] == P.E_UNKNOWN_AGENT
+    ok, out = host.handle_reset(None)
+    assert ok and P.loads(out)["reset"] == ["agent1", "agent2", "agent3"]
+    ok, out = host.handle_status()
+    assert ok and P.loads(out)["service_errors"] == {P.E_ENCODING: 1, P.E_UNKNOWN_AGENT: 2}
+
+
+def test_host_streams_a_stale_part_to_the_fail_safe():
+    import time
+
+    sc, host = demo_host(deadline=30.0, part_deadlines={"agent2": 0.05})
+    outlet = RecordingOutlet()
+    host.attach(outlet)
+    x = sc.initial_state()
+    x[0] = 9.9
+
+    def state(agent, t, shared=False):
+        msg = {"v": 1, "t": t, "x": x[sc.agent_slices[agent]].tolist()}
+        if shared:
+            msg["shared"] = x[sc.shared_slice].tolist()
+        return host.handle_state(agent, P.dumps(msg), None)
+
+    def desired(seq, t):
+        return host.handle_desired("agent1", P.dumps({"v": 1, "seq": seq, "t": t, "u_des": [1.0, 0.5], "dt": sc.dt}), None)
+
+    assert state("agent1", 0.0, shared=True) is None
+    r = desired(1, 0.0)  # agent2's and agent3's parts never arrived
+    assert r["status"] == P.STATUS_FAIL_SAFE and r["fallback"] == P.FALLBACK_NO_STATE
+    assert state("agent2", 0.0) is None and state("agent3", 0.0) is None
+    r = desired(2, 0.0)
+    assert r["status"] == "ok" and r["u"][0] == pytest.approx(0.2)
+    time.sleep(0.1)  # agent2's part ages past its 0.05 s
+    assert state("agent1", 0.1) is None
+    r = desired(3, 0.1)
+    assert r["fallback"] == P.FALLBACK_STALE and r["stale"] == ["agent2"] and r["u"] == [0.0, 0.0] and r["intervening"]
+    assert [a for a, _ in outlet.safe] == ["agent1"] * 3 and [m["seq"] for _, m in outlet.safe] == [1, 2, 3]
+    # a rejected stream message goes out as an error message, not a safe command
+    assert state("agent1", -5.0) == P.E_TIME and desired(4, 0.2)["fallback"] == P.FALLBACK_STALE  # agent2 still stale
+    assert host.handle_desired("agent1", b"{}", None) is None
+    assert [code for _, (code, _) in outlet.errors] == [P.E_TIME, P.E_MISSING]  # b"{}" has no "v"
+    # the watchdog (one pass, without its thread): every armed agent's own part is past its 30 s
+    assert host.watchdog.check(now=time.monotonic() + 60.0) == ["agent1", "agent2", "agent3"]
+    wd = {a: m for a, m in outlet.safe[-3:]}
+    assert all(m["fallback"] == P.FALLBACK_WATCHDOG for m in wd.values())
+    assert wd["agent1"]["seq"] == 4 and wd["agent2"]["seq"] == -1  # the last desired seq (none: -1)
+    c = host.status()["counters"]["agent1"]
+    assert c["stale_state"] == 2 and c["watchdog"] == 1 and c["safe_published"] == 5
+    assert host.status()["instance"]["zid"] == "test-instance"

@@ -2,7 +2,7 @@
 
 - :class:`FMUScenarioPlant`: one FMU instance per agent of a zoo scenario.
 - :func:`run_local`: filters in this process, implicit kinds on FMU trajectories.
-- :func:`run_service`: every decision through the Zenoh service (:class:`~rta_service.client.RTAClient`).
+- :func:`run_service`: every decision through the Zenoh service (:class:`~rta_service.service.client.RTAClient`).
 - :class:`ServiceProcess` / :func:`connect_or_start`: the service as a child process.
 - ``rta-service cosim`` and ``rta-service demo`` (:mod:`rta_service.cosim.cli`).
 """

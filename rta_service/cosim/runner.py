@@ -5,7 +5,7 @@
   JAX model along them); records where each trajectory came from and how far
   the FMU's backup trajectory is from the JAX model's prediction.
 - :func:`run_service`: every decision is a request to the RTA service over
-  Zenoh (:class:`~rta_service.client.RTAClient`); records round-trip latency.
+  Zenoh (:class:`~rta_service.service.client.RTAClient`); records round-trip latency.
 
 Both return a :class:`rta_service.sim.runner.SimResult`, so the summary and
 figures are the simulator's (``SimResult.summary``, ``write_figures``);
@@ -259,7 +259,7 @@ def run_service(scenario, client, plant, *, kind: str = "explicit_asif", steps: 
     ``progress_every`` steps with live figures. ``monitor``: a (warmed)
     :class:`Monitor` for the constraint values of the recorded states.
     """
-    from rta_service.client import RTAError
+    from rta_service.service.client import RTAError
 
     steps = scenario.steps if steps is None else int(steps)
     dt = float(scenario.dt)

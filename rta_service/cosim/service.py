@@ -61,7 +61,7 @@ class ServiceProcess:
     Args:
         scenario: the scenario name (or ``module:function``) passed to ``serve``.
         listen: the listen endpoint (default: a free loopback port).
-        name: the service name (``--name``).
+        name: the service name (``--service-name``).
         filter_kind: ``--filter-kind`` (default: the service's default).
         extra: further ``serve`` arguments.
         ready_timeout: seconds to wait for ``READY``.
@@ -72,7 +72,7 @@ class ServiceProcess:
         self.scenario = scenario
         self.listen = listen or endpoint(free_port())
         self.name = name
-        self.args = ["serve", "--scenario", scenario, "--listen", self.listen, "--name", name, "--log-level", log_level]
+        self.args = ["serve", "--scenario", scenario, "--listen", self.listen, "--service-name", name, "--log-level", log_level]
         if filter_kind:
             self.args += ["--filter-kind", filter_kind]
         self.args += list(extra or [])
@@ -205,7 +205,7 @@ def connect_or_start(scenario: str, connect: list[str] | None, *, name: str = "r
     a free loopback port) and the client connects to it. ``meanwhile()`` runs
     while a started service is still starting up.
     """
-    from rta_service.client import RTAClient, RTAUnavailable
+    from rta_service.service.client import RTAClient, RTAUnavailable
 
     if connect:
         client = RTAClient(connect=list(connect), service=name, timeout=client_timeout)

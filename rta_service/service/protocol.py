@@ -2,7 +2,7 @@
 
 Nothing here touches Zenoh, threads or clocks: every function maps bytes (or
 Python values) to values or raises :class:`ProtocolError` with a stable error
-code. The service (``server.py``) and the client (``rta_service.client``)
+code. The service (``host.py``) and the client (``rta_service.service.client``)
 share these functions, so both sides agree on the format by construction.
 See ``docs/protocol.md`` for the normative description.
 """

@@ -1,8 +1,12 @@
 """Python client for the RTA service (``rta-service serve``).
 
+It lives beside the protocol it speaks: the messages come from
+:mod:`~rta_service.service.protocol`, the keys from
+:mod:`~rta_service.service.keyexpr`, the same functions the service uses.
+
 ::
 
-    from rta_service.client import RTAClient
+    from rta_service.service.client import RTAClient
 
     with RTAClient(connect=["tcp/127.0.0.1:7447"]) as c:
         c.wait_ready(timeout=10)
@@ -26,6 +30,7 @@ from typing import Any, Callable
 import numpy as np
 
 from rta_service.service import protocol as P
+from rta_service.service.keyexpr import ServiceKeys
 
 
 class RTAError(Exception):
@@ -92,7 +97,7 @@ class RTAClient:
 
     Args:
         connect: Zenoh endpoints of the service (peer) or router.
-        service: the service name (``--name`` of the server; default ``rta``).
+        service: the service name, the ``<svc>`` in ``rta/<svc>/...`` (default ``rta``).
         mode: ``"peer"`` (default) or ``"client"`` (through a router).
         timeout: default per-request timeout in seconds.
         encoding: ``"json"`` (default) or ``"msgpack"``.
@@ -110,7 +115,8 @@ class RTAClient:
         if isinstance(connect, str):
             connect = [connect]
         self.service = service
-        self.prefix = f"rta/{service}"
+        self.keys = ServiceKeys(service)
+        self.prefix = self.keys.prefix
         self.timeout = float(timeout)
         self.retries = int(retries)
         if encoding not in ("json", "msgpack"):
@@ -123,7 +129,7 @@ class RTAClient:
         self._alive = threading.Event()
         self._alive_count = 0
         self._alive_lock = threading.Lock()
-        self._live_sub = self.session.liveliness().declare_subscriber(f"{self.prefix}/alive", self._on_alive, history=True)
+        self._live_sub = self.session.liveliness().declare_subscriber(self.keys.alive, self._on_alive, history=True)
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
 
@@ -141,7 +147,7 @@ class RTAClient:
     def wait_ready(self, timeout: float = 10.0) -> None:
         """Block until the service's liveliness token is seen; RTAUnavailable otherwise."""
         if not self._alive.wait(timeout):
-            raise RTAUnavailable(f"no liveliness token {self.prefix}/alive within {timeout} s")
+            raise RTAUnavailable(f"no liveliness token {self.keys.alive} within {timeout} s")
 
     @property
     def alive(self) -> bool:
@@ -202,17 +208,17 @@ class RTAClient:
 
     def filter_raw(self, agent: str, payload: bytes, timeout: float | None = None, encoding=None) -> FilterReply:
         """Send a pre-encoded request body (tests use it to send malformed requests)."""
-        out, enc = self._query(f"{self.prefix}/{agent}/filter", payload, self.timeout if timeout is None else timeout, encoding)
+        out, enc = self._query(self.keys.filter(agent), payload, self.timeout if timeout is None else timeout, encoding)
         return FilterReply.from_message(self._decode(out, enc))
 
     def status(self, timeout: float | None = None) -> dict:
-        out, enc = self._query(f"{self.prefix}/status", None, self.timeout if timeout is None else timeout)
+        out, enc = self._query(self.keys.status, None, self.timeout if timeout is None else timeout)
         return self._decode(out, enc)
 
     def status_all(self, timeout: float | None = None) -> list[dict]:
         """The status of every replica that answers."""
         out = []
-        for reply in self.session.get(f"{self.prefix}/status", target=self._zenoh.QueryTarget.ALL, consolidation=self._zenoh.ConsolidationMode.NONE,
+        for reply in self.session.get(self.keys.status, target=self._zenoh.QueryTarget.ALL, consolidation=self._zenoh.ConsolidationMode.NONE,
                                       timeout=self.timeout if timeout is None else timeout):
             if reply.ok is not None:
                 out.append(self._decode(reply.ok.payload.to_bytes(), reply.ok.encoding))
@@ -220,7 +226,7 @@ class RTAClient:
 
     def reset(self, agent: str | None = None, timeout: float | None = None) -> list[str]:
         """Reset the filter state and seq/t bookkeeping (one agent, or all)."""
-        key = f"{self.prefix}/reset" if agent is None else f"{self.prefix}/{agent}/reset"
+        key = self.keys.reset if agent is None else self.keys.agent_reset(agent)
         out, enc = self._query(key, None, self.timeout if timeout is None else timeout)
         if agent is None:
             self._seq.clear()
@@ -240,12 +246,12 @@ class RTAClient:
         msg = {"v": P.PROTOCOL_VERSION, "t": float(t), "x": [float(e) for e in np.ravel(x)]}
         if shared is not None:
             msg["shared"] = [float(e) for e in np.ravel(shared)]
-        self._pub(f"{self.prefix}/{agent}/state").put(P.dumps(msg, self.encoding), encoding=self._zenc)
+        self._pub(self.keys.state(agent)).put(P.dumps(msg, self.encoding), encoding=self._zenc)
 
     def publish_desired(self, agent: str, u_des, dt: float, t: float, seq: int | None = None) -> int:
         seq = self.next_seq(agent) if seq is None else int(seq)
         msg = {"v": P.PROTOCOL_VERSION, "seq": seq, "t": float(t), "u_des": [float(e) for e in np.ravel(u_des)], "dt": float(dt)}
-        self._pub(f"{self.prefix}/{agent}/desired").put(P.dumps(msg, self.encoding), encoding=self._zenc)
+        self._pub(self.keys.desired(agent)).put(P.dumps(msg, self.encoding), encoding=self._zenc)
         return seq
 
     def subscribe_safe(self, agent: str, callback: Callable[[FilterReply], None]):
@@ -257,7 +263,7 @@ class RTAClient:
             except Exception:  # noqa: BLE001 - never raise into zenoh
                 pass
 
-        sub = self.session.declare_subscriber(f"{self.prefix}/{agent}/safe", on_sample)
+        sub = self.session.declare_subscriber(self.keys.safe(agent), on_sample)
         self._subs.append(sub)
         return sub
 
@@ -268,7 +274,7 @@ class RTAClient:
             except Exception:  # noqa: BLE001
                 pass
 
-        sub = self.session.declare_subscriber(f"{self.prefix}/{agent}/error", on_sample)
+        sub = self.session.declare_subscriber(self.keys.error(agent), on_sample)
         self._subs.append(sub)
         return sub
 

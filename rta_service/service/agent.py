@@ -1,0 +1,95 @@
+"""One served agent: its filter, its seq/t bookkeeping and its counters.
+
+The :class:`ServiceHost` keeps one :class:`AgentRuntime` per served agent.
+Everything here is guarded by the runtime's ``lock`` (the host takes it
+around a decision); nothing here knows about a transport.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rta_service.service import protocol as P
+
+LATENCY_WINDOW = 8192  # the status' latency percentiles are over the last this many requests
+
+
+@dataclass
+class AgentRuntime:
+    name: str
+    rta: Any  # the agent's filter object (Scenario.make_filter)
+    deadline: float  # s: the age of the agent's own state part beyond which the watchdog fires
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    last_seq: int | None = None
+    last_t: float | None = None
+    last_payload: bytes | None = None
+    last_reply: dict | None = None
+    requests: int = 0
+    interventions: int = 0
+    fallbacks: int = 0
+    errors: int = 0
+    watchdog: int = 0
+    stale_state: int = 0
+    safe_published: int = 0
+    latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=LATENCY_WINDOW))
+    error_codes: collections.Counter = field(default_factory=collections.Counter)
+
+    # ---------------------------------------------------------------- seq / t rules
+    def replay_or_check(self, seq: int, t: float, payload: bytes | None) -> dict | None:
+        """The sequence and time rules of a request (docs/protocol.md, "Sequencing").
+
+        Returns the last reply when this is an identical retry of the last accepted request
+        (same seq, same payload: it is answered again, not filtered twice), None when the
+        request may be filtered; raises ``seq_regression`` (seq not after the last accepted
+        one) or ``time_regression`` (t older than the last accepted one).
+        """
+        if self.last_seq is not None:
+            if seq == self.last_seq and payload is not None and payload == self.last_payload and self.last_reply is not None:
+                return self.last_reply
+            if seq <= self.last_seq:
+                raise P.ProtocolError(P.E_SEQ, f"seq {seq} is not after the last accepted seq {self.last_seq}")
+        if self.last_t is not None and t < self.last_t:
+            raise P.ProtocolError(P.E_TIME, f"t {t} is older than the last accepted t {self.last_t}")
+        return None
+
+    def accept(self, seq: int, t: float, payload: bytes | None) -> None:
+        """Record an accepted request: the next one must come after it."""
+        self.last_seq, self.last_t, self.last_payload = seq, t, payload
+
+    def reset(self):
+        """The filter's own state and the seq/t bookkeeping (the counters stay)."""
+        self.rta.reset()
+        self.last_seq = self.last_t = self.last_payload = self.last_reply = None
+
+    def clear_counters(self):
+        self.requests = self.interventions = self.fallbacks = self.errors = 0
+        self.latencies.clear()
+        self.error_codes.clear()
+
+    def count_error(self, code: str):
+        self.errors += 1
+        self.error_codes[code] += 1
+
+    def counters(self) -> dict:
+        lat = np.asarray(self.latencies, dtype=np.float64)
+        if lat.size:
+            p50, p90, p99 = np.percentile(lat, [50, 90, 99])
+            latency = {"n": int(lat.size), "p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(lat.max())}
+        else:
+            latency = {"n": 0, "p50": None, "p90": None, "p99": None, "max": None}
+        return {
+            "requests": self.requests,
+            "interventions": self.interventions,
+            "fallbacks": self.fallbacks,
+            "errors": self.errors,
+            "error_codes": dict(self.error_codes),
+            "watchdog": self.watchdog,
+            "stale_state": self.stale_state,
+            "safe_published": self.safe_published,
+            "latency_us": latency,
+        }

@@ -1,0 +1,376 @@
+"""The service host: every decision of the RTA service, with no transport in it.
+
+Design: **host = logic, transport = Zenoh, keyexpr = names.**
+
+- The :class:`ServiceHost` (this module) owns the per-agent filters
+  (:class:`~rta_service.service.agent.AgentRuntime`), the seq/t rules, the state
+  assembly and the watchdog (:mod:`~rta_service.service.streams`), the fail-safe
+  commands (:mod:`~rta_service.service.fail_safe`), the counters and the status.
+  It takes each message as ``(agent, payload bytes, encoding)`` and returns the
+  reply bytes; it never raises into its caller and imports no transport.
+- A transport (today :class:`~rta_service.service.zenoh_transport.ZenohTransport`)
+  receives messages, reads the agent from the key they arrived on
+  (:mod:`~rta_service.service.keyexpr`), calls the host, and sends back what the
+  host returns. What the host sends unasked (the ``safe`` stream, the watchdog's
+  fail-safe, stream ``error`` messages) goes out through the :class:`Outlet` the
+  transport attaches (:meth:`ServiceHost.attach`).
+
+A future transport, e.g. a MAVLink bridge, plugs in the same way: decode the
+vehicle's messages into the protocol's requests (``protocol.filter_request``,
+the state and desired messages), call :meth:`ServiceHost.handle_filter` /
+:meth:`~ServiceHost.handle_state` / :meth:`~ServiceHost.handle_desired`, encode
+the reply for the vehicle, and implement :class:`Outlet` to deliver the safe
+commands. Several transports may share one host (each agent's lock serializes
+its decisions); only one outlet is attached at a time.
+
+Threading: transports call the host from their own threads. Each agent's filter
+object (and its seq/t bookkeeping) is guarded by that agent's lock; no
+exception ever leaves a ``handle_*`` method (it becomes an error reply or an
+error message, and is counted). The desired command is never passed through
+unchecked: if the filter raises unexpectedly the reply carries the agent's
+backup action (or, when that cannot be computed, the fail-safe command) with
+``fallback = "internal_error"``.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import os
+import time
+from typing import Any, Protocol
+
+import numpy as np
+
+from rta_service.service import protocol as P
+from rta_service.service.agent import AgentRuntime
+from rta_service.service.config import ServiceConfig, check_against_scenario
+from rta_service.service.fail_safe import FailSafeCommands
+from rta_service.service.scenario import Scenario, shared_slice, slice_len
+from rta_service.service.streams import StateAssembler, Watchdog
+
+log = logging.getLogger("rta_service.service")
+
+try:
+    from rta_service import InvalidInputError  # type: ignore[attr-defined]
+except ImportError:  # core not importable: only the demo's own class can be raised
+    InvalidInputError = None  # type: ignore[assignment]
+
+
+def _package_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("rta-service")
+    except Exception:  # noqa: BLE001
+        return "unknown"
+
+
+class Outlet(Protocol):
+    """Where the host's unasked messages go (implemented by a transport)."""
+
+    def publish_safe(self, agent: str, body: bytes, encoding: str) -> bool:
+        """Send a ``safe`` message (an encoded reply); True if it went out."""
+
+    def publish_error(self, agent: str, body: bytes) -> None:
+        """Send a stream ``error`` message (a JSON error payload)."""
+
+    def instance_id(self) -> str | None:
+        """This instance's id on the transport (the status' ``instance.zid``), if any."""
+
+
+class NullOutlet:
+    """No transport attached: unasked messages are dropped (and not counted as published)."""
+
+    def publish_safe(self, agent: str, body: bytes, encoding: str) -> bool:
+        return False
+
+    def publish_error(self, agent: str, body: bytes) -> None:
+        return None
+
+    def instance_id(self) -> str | None:
+        return None
+
+
+class ServiceHost:
+    """One filter per agent of a scenario, served to whatever transport calls it."""
+
+    def __init__(self, scenario: Scenario, cfg: ServiceConfig):
+        self.scenario = scenario
+        self.cfg = cfg
+        self.agent_names = check_against_scenario(cfg, scenario)
+        self.state_dim = int(scenario.state_dim)
+        self.control_dim = int(scenario.control_dim)
+        self.shared = shared_slice(scenario)
+        self.agents: dict[str, AgentRuntime] = {}
+        for a in self.agent_names:
+            rta = scenario.make_filter(a, kind=cfg.filter_kind, **cfg.filter_options)
+            self.agents[a] = AgentRuntime(a, rta, cfg.deadline_for(a))
+        self.fail_safes = FailSafeCommands(scenario, cfg.fail_safe, self.state_dim, self.control_dim)
+        self.assembler = StateAssembler(self.state_dim, dict(scenario.agent_slices), self.shared, self.agent_names)
+        # every part a decision uses (each agent's slice, the shared entries) has its own deadline
+        self.part_deadlines = {part: cfg.part_deadline(part) for part in self.assembler.parts()}
+        self.watchdog = Watchdog(self.assembler, {a: r.deadline for a, r in self.agents.items()},
+                                 cfg.watchdog_period, self._on_stale)
+        self.service_errors = collections.Counter()  # errors not attributable to a served agent
+        self._last_desired_seq: dict[str, int] = {}
+        self.outlet: Outlet = NullOutlet()
+        self._started: float | None = None
+
+    def attach(self, outlet: Outlet) -> None:
+        """Send the unasked messages (safe, watchdog, stream errors) through ``outlet``."""
+        self.outlet = outlet
+
+    # ------------------------------------------------------------------ fail-safe commands
+    def fail_safe_u(self, agent: str, x: np.ndarray | None) -> np.ndarray:
+        """The fail-safe command, always within the agent filter's control bounds."""
+        return self.fail_safes.fail_safe(agent, x, getattr(self.agents.get(agent), "rta", None))
+
+    def internal_error_u(self, rt: AgentRuntime, x) -> np.ndarray:
+        """The command for an internal error (the backup action, else the fail-safe)."""
+        return self.fail_safes.internal_error(rt.name, rt.rta, x)
+
+    # ------------------------------------------------------------------ request / reply
+    def _run_filter(self, rt: AgentRuntime, seq: int, t: float, x, u_des, dt, payload: bytes | None, t0: float) -> dict:
+        """Checks seq/t, runs the filter, updates counters. Caller holds rt.lock.
+        Raises ProtocolError for rejected requests."""
+        replay = rt.replay_or_check(seq, t, payload)
+        if replay is not None:
+            return replay
+        try:
+            result = rt.rta.filter(x, u_des, dt)
+            reply = P.result_to_reply(seq, result, 0.0)
+            u = reply["u"]
+            if len(u) != self.control_dim or not all(map(math.isfinite, u)):
+                raise RuntimeError(f"filter returned a bad command {reply['u']!r}")
+        except Exception as exc:  # noqa: BLE001
+            if InvalidInputError is not None and isinstance(exc, InvalidInputError):
+                raise P.ProtocolError(P.E_INVALID_INPUT, str(exc)) from None
+            if type(exc).__name__ == "InvalidInputError":
+                raise P.ProtocolError(P.E_INVALID_INPUT, str(exc)) from None
+            log.exception("filter for %s raised; replying with the fail-safe", rt.name)
+            rt.count_error(P.E_INTERNAL)
+            reply = P.fail_safe_reply(seq, self.internal_error_u(rt, x), P.FALLBACK_INTERNAL)
+        rt.accept(seq, t, payload)
+        rt.requests += 1
+        if reply["intervening"]:
+            rt.interventions += 1
+        if reply["fallback"] is not None:
+            rt.fallbacks += 1
+        lat = (time.perf_counter() - t0) * 1e6
+        reply["latency_us"] = lat
+        rt.latencies.append(lat)
+        rt.last_reply = reply
+        return reply
+
+    def handle_filter(self, agent: str, payload: bytes, encoding: Any) -> tuple[bool, bytes, str]:
+        """Serve one filter request: (ok, reply bytes, encoding). Never raises.
+
+        ``encoding``: the request's encoding (a string such as ``"application/msgpack"``,
+        or None for JSON); the reply is in the same encoding. Not ok: an error payload."""
+        t0 = time.perf_counter()
+        enc = P.JSON
+        rt = None
+        try:
+            enc = P.normalize_encoding(encoding)
+            rt = self.agents.get(agent)
+            if rt is None:
+                raise P.ProtocolError(P.E_UNKNOWN_AGENT, f"agent {agent!r} is not served here (agents: {', '.join(self.agent_names)})")
+            req = P.decode_filter_request(payload, enc, self.state_dim, self.control_dim)
+            with rt.lock:
+                reply = self._run_filter(rt, req.seq, req.t, req.x, req.u_des, req.dt, payload, t0)
+            return True, P.encode_reply(reply, enc), enc
+        except P.ProtocolError as exc:
+            self._count_error(rt, exc.code)
+            return False, P.error_payload(exc.code, exc.message, enc), enc
+        except Exception as exc:  # noqa: BLE001 - never escape
+            log.exception("unexpected failure serving %s", agent)
+            self._count_error(rt, P.E_INTERNAL)
+            return False, P.error_payload(P.E_INTERNAL, f"{type(exc).__name__}: {exc}", enc), enc
+
+    def _count_error(self, rt: AgentRuntime | None, code: str):
+        if rt is None:
+            self.service_errors[code] += 1
+        else:
+            rt.count_error(code)
+
+    # ------------------------------------------------------------------ streams
+    def handle_state(self, agent: str, payload: bytes, encoding: Any) -> str | None:
+        """Store a state part; returns an error code or None. Never raises."""
+        rt = self.agents.get(agent)
+        try:
+            enc = P.normalize_encoding(encoding)
+            if agent not in self.scenario.agent_slices:
+                raise P.ProtocolError(P.E_UNKNOWN_AGENT, f"no agent {agent!r} in scenario {self.scenario.name!r}")
+            own = slice_len(self.scenario.agent_slices[agent], self.state_dim)
+            upd = P.parse_state_update(P.loads(payload, enc), own, self.state_dim, self.assembler.shared_dim)
+            last = self.assembler.last_t(agent)
+            if last is not None and upd.t < last:
+                raise P.ProtocolError(P.E_TIME, f"state t {upd.t} is older than the last one {last}")
+            self.assembler.update(agent, upd.t, upd.x, upd.shared)
+            if rt is not None:
+                self.watchdog.arm(agent)
+            return None
+        except P.ProtocolError as exc:
+            self._count_error(rt, exc.code)
+            self._publish_error(agent, exc.code, exc.message)
+            return exc.code
+        except Exception:  # noqa: BLE001 - logged with its traceback, counted, never fatal
+            log.exception("unexpected failure handling state of %s", agent)
+            self._count_error(rt, P.E_INTERNAL)
+            return P.E_INTERNAL
+
+    def handle_desired(self, agent: str, payload: bytes, encoding: Any) -> dict | None:
+        """Filter a streamed desired command against the assembled state and
+        publish the safe command (or the flagged fail-safe); returns the reply
+        (None for a rejected message). Never raises."""
+        t0 = time.perf_counter()
+        rt = self.agents.get(agent)
+        enc = P.JSON
+        try:
+            enc = P.normalize_encoding(encoding)
+            if rt is None:
+                raise P.ProtocolError(P.E_UNKNOWN_AGENT, f"agent {agent!r} is not served here")
+            cmd = P.parse_desired(P.loads(payload, enc), self.control_dim)
+            self.watchdog.arm(agent)
+            self._last_desired_seq[agent] = cmd.seq
+            x = self.assembler.full_state()
+            now = time.monotonic()
+            with rt.lock:
+                stale = [] if x is None else self.assembler.stale_parts(self.part_deadlines, now)
+                if x is None or not self.assembler.is_fresh(agent, rt.deadline, now) or stale:
+                    # own part stale: the watchdog's case; another part stale: stale_state
+                    if x is None:
+                        reason = P.FALLBACK_NO_STATE
+                    elif not self.assembler.is_fresh(agent, rt.deadline, now):
+                        reason = P.FALLBACK_WATCHDOG
+                    else:
+                        reason = P.FALLBACK_STALE
+                        rt.stale_state += 1
+                    reply = P.fail_safe_reply(cmd.seq, self.fail_safe_u(agent, x if x is not None else self.assembler.latest()), reason,
+                                              (time.perf_counter() - t0) * 1e6, stale=None if x is None else stale)
+                    rt.requests += 1
+                    rt.fallbacks += 1
+                    rt.interventions += 1
+                else:
+                    reply = self._run_filter(rt, cmd.seq, cmd.t, x, cmd.u_des, cmd.dt, None, t0)
+            self._publish_safe(agent, reply, enc)
+            return reply
+        except P.ProtocolError as exc:
+            self._count_error(rt, exc.code)
+            self._publish_error(agent, exc.code, exc.message)
+            return None
+        except Exception:  # noqa: BLE001 - logged with its traceback, counted, never fatal
+            log.exception("unexpected failure handling desired of %s", agent)
+            self._count_error(rt, P.E_INTERNAL)
+            return None
+
+    def _on_stale(self, agent: str, age: float):
+        """The watchdog's callback: the agent's own part is past its deadline."""
+        rt = self.agents[agent]
+        x = self.assembler.latest()
+        reply = P.fail_safe_reply(self._last_desired_seq.get(agent, -1), self.fail_safe_u(agent, x), P.FALLBACK_WATCHDOG,
+                                  stale=self.assembler.stale_parts(self.part_deadlines))
+        with rt.lock:
+            rt.watchdog += 1
+            rt.fallbacks += 1
+        self._publish_safe(agent, reply, P.JSON)
+
+    def _publish_safe(self, agent: str, reply: dict, enc: str):
+        try:
+            if self.outlet.publish_safe(agent, P.encode_reply(reply, enc), enc):
+                self.agents[agent].safe_published += 1
+        except Exception:  # noqa: BLE001
+            log.exception("publishing safe command for %s failed", agent)
+
+    def _publish_error(self, agent: str, code: str, message: str):
+        try:
+            self.outlet.publish_error(agent, P.error_payload(code, message))
+        except Exception:  # noqa: BLE001 - a lost error report is not worth a log line per message
+            pass
+
+    # ------------------------------------------------------------------ status / reset
+    def status(self) -> dict:
+        return {
+            "v": P.PROTOCOL_VERSION,
+            "protocol_version": P.PROTOCOL_VERSION,
+            "version": _package_version(),
+            "service": self.cfg.name,
+            "scenario": str(getattr(self.scenario, "name", "?")),
+            "filter_kind": self.cfg.filter_kind,
+            "agents": list(self.agent_names),
+            "state_dim": self.state_dim,
+            "control_dim": self.control_dim,
+            "encodings": list(P.ENCODINGS),
+            "deadlines": {a: r.deadline for a, r in self.agents.items()},
+            "part_deadlines": dict(self.part_deadlines),
+            "instance": {"pid": os.getpid(), "zid": self.outlet.instance_id()},
+            "uptime_s": 0.0 if self._started is None else time.monotonic() - self._started,
+            "counters": {a: r.counters() for a, r in self.agents.items()},
+            "service_errors": dict(self.service_errors),
+            "streaming": {"armed": sorted(self.watchdog.armed()), "missing": self.assembler.missing()},
+        }
+
+    def handle_status(self) -> tuple[bool, bytes]:
+        """The status reply (JSON): (ok, body). Never raises."""
+        try:
+            return True, P.dumps(self.status())
+        except Exception as exc:  # noqa: BLE001
+            return False, P.error_payload(P.E_INTERNAL, str(exc))
+
+    def reset(self, agents: list[str] | None = None) -> list[str]:
+        """Reset the filter state and seq/t bookkeeping of ``agents`` (None or empty: all),
+        and disarm their watchdog; raises ``unknown_agent`` (resetting nothing)."""
+        names = self.agent_names if not agents else agents
+        for a in names:
+            if a not in self.agents:
+                raise P.ProtocolError(P.E_UNKNOWN_AGENT, f"agent {a!r} is not served here")
+        for a in names:
+            rt = self.agents[a]
+            with rt.lock:
+                rt.reset()
+            self.watchdog.disarm(a)
+        return list(names)
+
+    def handle_reset(self, agents: list[str] | None) -> tuple[bool, bytes]:
+        """The reset reply (JSON): (ok, body). Never raises."""
+        try:
+            done = self.reset(agents)
+            return True, P.dumps({"v": P.PROTOCOL_VERSION, "reset": done})
+        except P.ProtocolError as exc:
+            self.service_errors[exc.code] += 1
+            return False, P.error_payload(exc.code, exc.message)
+        except Exception as exc:  # noqa: BLE001
+            return False, P.error_payload(P.E_INTERNAL, str(exc))
+
+    # ------------------------------------------------------------------ lifecycle
+    def warmup(self):
+        """Compile every filter and exercise the whole request path once, then reset."""
+        x0 = np.asarray(self.scenario.initial_state(), dtype=np.float64)
+        dt = float(getattr(self.scenario, "dt", 0.1) or 0.1)
+        for a, rt in self.agents.items():
+            primary = getattr(self.scenario, "primary", None)
+            try:
+                u0 = np.asarray(primary(a, x0, 0.0), dtype=np.float64) if primary else np.zeros(self.control_dim)
+            except Exception:  # noqa: BLE001
+                u0 = np.zeros(self.control_dim)
+            if hasattr(rt.rta, "warmup"):
+                rt.rta.warmup(x0, u0, dt)
+            for enc in P.ENCODINGS:
+                for i in range(3):
+                    body = P.dumps(P.filter_request(i, 0.0, x0, u0, dt), enc)
+                    self.handle_filter(a, body, enc)
+                    with rt.lock:
+                        rt.reset()
+            rt.clear_counters()
+        P.dumps(self.status())
+
+    def start(self):
+        """Start the watchdog and the uptime clock (the transport calls this once its
+        subscriptions are in place)."""
+        self.watchdog.start()
+        self._started = time.monotonic()
+
+    def stop(self):
+        self.watchdog.stop()

@@ -1,0 +1,92 @@
+"""Every Zenoh key expression of the RTA service, built and parsed in this one module.
+
+The service and the client both take their keys from :class:`ServiceKeys`, so
+the two sides name the same keys by construction (the table in
+``docs/protocol.md``, "Keys")::
+
+    rta/<svc>/<agent>/filter    queryable       one decision (request/reply)
+    rta/<svc>/<agent>/state     subscribed      streaming: the agent's part of the state
+    rta/<svc>/<agent>/desired   subscribed      streaming: a desired command
+    rta/<svc>/<agent>/safe      published       streaming: the filtered (or fail-safe) command
+    rta/<svc>/<agent>/error     published       streaming: a rejected stream message
+    rta/<svc>/<agent>/reset     queryable       reset one agent
+    rta/<svc>/reset             queryable       reset every agent
+    rta/<svc>/status            queryable       status and counters
+    rta/<svc>/alive             liveliness      present while serving
+
+``<svc>`` is one key chunk (``config.check_service_name`` refuses ``/`` and
+wildcards), so the agent is always the third chunk of a per-agent key. The
+service declares its per-agent keys once, with :data:`ANY_AGENT` in the agent
+chunk, and reads the agent back from the key each message arrives on
+(:func:`agent_of`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+ROOT = "rta"  # the first chunk of every key
+ANY_AGENT = "*"  # the agent chunk of the service's declarations: one per key kind, not per agent
+
+_AGENT_CHUNK = 2  # rta / <svc> / <agent> / ...
+
+
+@dataclass(frozen=True)
+class ServiceKeys:
+    """The keys of one service (``rta/<service>/...``)."""
+
+    service: str
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.service}"
+
+    # ---------------------------------------------------------------- per agent
+    def filter(self, agent: str) -> str:
+        return f"{self.prefix}/{agent}/filter"
+
+    def state(self, agent: str) -> str:
+        return f"{self.prefix}/{agent}/state"
+
+    def desired(self, agent: str) -> str:
+        return f"{self.prefix}/{agent}/desired"
+
+    def safe(self, agent: str) -> str:
+        return f"{self.prefix}/{agent}/safe"
+
+    def error(self, agent: str) -> str:
+        return f"{self.prefix}/{agent}/error"
+
+    def agent_reset(self, agent: str) -> str:
+        return f"{self.prefix}/{agent}/reset"
+
+    # ---------------------------------------------------------------- whole service
+    @property
+    def reset(self) -> str:
+        return f"{self.prefix}/reset"
+
+    @property
+    def status(self) -> str:
+        return f"{self.prefix}/status"
+
+    @property
+    def alive(self) -> str:
+        return f"{self.prefix}/alive"
+
+
+def agent_of(key: Any) -> str:
+    """The agent chunk of a per-agent key (a ``str`` or a ``zenoh.KeyExpr``).
+
+    The chunk is returned as written, so a query on a wildcard key (``rta/svc/*/filter``)
+    yields ``"*"``, which no agent is named: the service answers ``unknown_agent``.
+    A key with fewer chunks raises IndexError (it cannot match a per-agent declaration).
+    """
+    return str(key).split("/")[_AGENT_CHUNK]
+
+
+def reset_agents(key: Any) -> list[str] | None:
+    """The agents a reset query on ``key`` names: ``[agent]`` for ``rta/<svc>/<agent>/reset``,
+    None (every agent) for ``rta/<svc>/reset``."""
+    chunks = str(key).split("/")
+    return [chunks[_AGENT_CHUNK]] if len(chunks) == 4 else None
