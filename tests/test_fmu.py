@@ -722,7 +722,7 @@ def _fail_nth_do_step(prop, nth: int) -> list:
     import ctypes
 
     calls = []
-    raw = prop._api.raw_step if prop.rollout_engine == "xla" else prop._f_step
+    raw = prop._instance.api.raw_step if prop.rollout_engine == "xla" else prop._instance.f_step
 
     def do_step(comp, t, h, flag):
         calls.append(t)
@@ -730,9 +730,9 @@ def _fail_nth_do_step(prop, nth: int) -> list:
 
     if prop.rollout_engine == "xla":
         proto = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int)
-        prop._api.raw_step = prop._fault_hook = proto(do_step)
+        prop._instance.api.raw_step = prop._fault_hook = proto(do_step)
     else:
-        prop._f_step = do_step
+        prop._instance.f_step = do_step
     return calls
 
 
@@ -790,7 +790,7 @@ def test_xla_fmi3_terminate_or_early_return_is_a_failed_step(cwh3_path):
     b, d = ctypes.POINTER(ctypes.c_bool), ctypes.POINTER(ctypes.c_double)
     proto = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_bool, b, b, b, d)
     with FMUPropagator(cwh3_path, state=CWH_STATE, inputs=CWH_INPUTS, x0=X0, rollout_engine="xla") as p:
-        raw, calls, answer = p._api.raw_step, [], {}
+        raw, calls, answer = p._instance.api.raw_step, [], {}
 
         def do_step(comp, t, h, flag, event, terminate, early, last):
             st = raw(comp, t, h, flag, event, terminate, early, last)
@@ -801,7 +801,7 @@ def test_xla_fmi3_terminate_or_early_return_is_a_failed_step(cwh3_path):
                 last[0] = t + h / 2
             return st
 
-        p._api.raw_step = hook = proto(do_step)
+        p._instance.api.raw_step = hook = proto(do_step)
         for key, msg in (("terminate", "requested terminateSimulation"), ("early", "returned early at t=2.5")):
             calls.clear()
             answer = {key: True}
@@ -818,7 +818,7 @@ def test_xla_fmi3_terminate_or_early_return_is_a_failed_step(cwh3_path):
 
 def test_xla_program_is_compiled_once_across_instances(cwh_path):
     """The FMU's pointers are runtime operands: new instances reuse the compiled rollout."""
-    from rta_service.fmu.propagator import _xla_program
+    from rta_service.fmu.engines import xla_program
 
     back = BackupController.stateless(lambda x, p: jnp.clip(-K_J @ x, -0.7, 0.7), name="once")
     results = []
@@ -828,7 +828,7 @@ def test_xla_program_is_compiled_once_across_instances(cwh_path):
             p._recover()  # a fresh instance (new component pointer) within the same propagator
             results.append(p.rollout(X0, back, (), 25, 1.0))
     assert all(r.ok for r in results) and all(np.array_equal(r.xs, results[0].xs) for r in results)
-    assert _xla_program(back, True, None, None, 25, 6, 3)._cache_size() == 1
+    assert xla_program(back, True, None, None, 25, 6, 3)._cache_size() == 1
 
 
 def test_engine_selection_and_fallback(cwh_path, monkeypatch):
@@ -873,12 +873,12 @@ bad = BackupController(lambda x, c, p: (jnp.where(c >= 4, jnp.nan, 0.0) * p["g"]
 prop = FMUPropagator(sys.argv[1], state=CWH_STATE, inputs=CWH_INPUTS, rollout_engine="xla")
 other = FMUPropagator(sys.argv[1], state=CWH_STATE, inputs=CWH_INPUTS, rollout_engine="xla")  # created last, alive
 threads = []
-raw = prop._api.raw_step
+raw = prop._instance.api.raw_step
 proto = ctypes.CFUNCTYPE(raw.restype, *raw.argtypes)  # the FMU's own doStep signature (FMI 2 or 3)
 def spy(*args):  # Python code inside the XLA program, on whatever thread runs it
     threads.append(threading.get_ident())
     return raw(*args)
-prop._api.raw_step = hook = proto(spy)
+prop._instance.api.raw_step = hook = proto(spy)
 
 @jax.jit
 def slow(m):  # ~1 s: the rollout's input is not ready when it is dispatched, so XLA runs it on a worker thread

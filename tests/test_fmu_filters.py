@@ -45,28 +45,28 @@ def docking():
 class StepFault:
     """Fault injection at the FMI level: the ``at``-th ``doStep`` after arming returns Error (3).
 
-    Both rollout engines are covered: the Python loop calls ``prop._f_step``
+    Both rollout engines are covered: the Python loop calls ``prop._instance.f_step``
     (signature ``(comp, t, h, noSetPrior)`` for FMI 2 and FMI 3 FMUs alike),
-    the XLA engine the C function at ``prop._api.raw_step`` (``fmi2DoStep`` /
+    the XLA engine the C function at ``prop._instance.api.raw_step`` (``fmi2DoStep`` /
     ``fmi3DoStep``), here replaced by a ctypes callback with that signature,
     so the fault also runs Python code from inside the XLA program.
     """
 
     def __init__(self, prop):
-        self.real = prop._f_step
+        self.real = prop._instance.f_step
         self.countdown = 0
         self.fired = 0
         self.calls = 0
-        prop._f_step = self
+        prop._instance.f_step = self
         if prop.rollout_engine == "xla":
-            raw = prop._api.raw_step
+            raw = prop._instance.api.raw_step
             proto = ctypes.CFUNCTYPE(raw.restype, *raw.argtypes)  # the FMU's own doStep signature (FMI 2 or 3)
 
             def raw_fault(comp, t, h, flag, *outs):
                 return 3 if self._fire() else raw(comp, t, h, flag, *outs)
 
             self._raw_fault = proto(raw_fault)  # keep the callback alive
-            prop._api.raw_step = self._raw_fault
+            prop._instance.api.raw_step = self._raw_fault
 
     def arm(self, at: int):
         self.countdown = int(at)

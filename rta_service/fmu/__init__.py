@@ -8,7 +8,30 @@
   (``prop.mode`` is ``"rewind"`` or ``"reinit"``, ``prop.fmi_version``
   ``"2.0"`` or ``"3.0"``, ``prop.rollout_engine`` ``"xla"`` (a rollout is one
   XLA program with an FFI custom call per step) or ``"python"``).
+
+What lives where (each module one idea; the public names are the ones below):
+
+- ``errors``: the exception classes (all :class:`FMUError`).
+- ``build``: compiling the bundled FMU sources and the XLA FFI handler (cached by fingerprint).
+- ``model``: the FMU's files and ``modelDescription.xml`` alone, no binary
+  loaded: the load checks, and the configuration by names resolved into
+  variables by role, the mode and the state setters (how ``x0`` is placed).
+- ``bindings``: what differs between FMI 2.0 and 3.0 (loading, raw ctypes
+  calls with one signature, function names, logging).
+- ``instance``: one instantiated FMU, its value references and buffers, every
+  FMI status check, and the one stepping helper (set inputs, ``doStep``, get
+  state; status and finiteness checked).
+- ``engines``: the rollout loop in Python and as one XLA program, the
+  trajectory's finiteness check, their compiled backups (in the one backup
+  cache of :mod:`rta_service.propagators`, shared with ``ExternalPropagator``).
+- ``xla_rollout``: the XLA program and the FFI handler's registration.
+- ``propagator``: :class:`FMUPropagator` / :class:`FMUPlant` composing the
+  above: the modes (rewind / reinit), the session around each rollout, the
+  plant's live state, snapshots.
+- ``cli``: ``rta-service fmu build``.
 """
+
+from rta_service.propagators import jitted_backup  # the one backup cache, re-exported
 
 from .build import available_models, build_fmu, default_cache_dir, source_dir
 from .errors import (
@@ -22,7 +45,7 @@ from .errors import (
     FMUPlatformError,
     FMUVariableError,
 )
-from .propagator import FMUPlant, FMUPropagator, FMUSnapshot, jitted_backup
+from .propagator import FMUPlant, FMUPropagator, FMUSnapshot
 
 CWH_STATE = ["x", "y", "z", "vx", "vy", "vz"]
 CWH_INPUTS = ["Fx", "Fy", "Fz"]

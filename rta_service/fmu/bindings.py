@@ -1,8 +1,8 @@
 """What differs between FMI 2.0 and FMI 3.0 co-simulation: loading, the raw calls and their names.
 
-:class:`~rta_service.fmu.propagator.FMUPropagator` talks to one binding per
-FMU. Each exposes the same raw ctypes call signatures, so the propagator's
-hot loops do not branch on the FMI version.
+:class:`~rta_service.fmu.instance.FMUInstance` talks to one binding per
+FMU. Each exposes the same raw ctypes call signatures, so the hot loops
+(``FMUInstance.step``, the XLA engine) do not branch on the FMI version.
 """
 
 from __future__ import annotations

@@ -37,11 +37,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import FMUError
-
 TARGET = "rta_fmu_cosim_step"
-N_STATUS = 5  # failed, which call, that call's status, FMI 3 doStep reason, worst status
-CALLS = {1: "set", 2: "step", 3: "get"}
+N_STATUS = 5  # failed, which call (1 set, 2 doStep, 3 get), that call's status, FMI 3 doStep reason, worst status
 
 _lock = threading.Lock()
 _state: tuple[str, Any] | None = None  # ("ok", library path) or ("error", reason)
@@ -72,13 +69,6 @@ def availability() -> tuple[bool, str]:
             _state = _load()
         kind, info = _state
     return kind == "ok", str(info)
-
-
-def require() -> None:
-    """Raise :class:`FMUError` unless the engine can run."""
-    ok, why = availability()
-    if not ok:
-        raise FMUError(f"rollout_engine='xla' is not available: {why}")
 
 
 def fn_address(fn) -> int:
