@@ -118,6 +118,7 @@ def main() -> int:
 
     from rta_service.service.client import RTAClient
     from rta_service.service import protocol as P
+    from rta_service.service.keyexpr import ServiceKeys
 
     spec, sc = load_scenario(a.scenario)
     agents = list(sc.agents)[:5]
@@ -228,7 +229,7 @@ def main() -> int:
             mseq[i] += 1
             body = P.dumps(P.filter_request(mseq[i], mseq[i] * 0.05, mx, [0.5, 0.0], 0.05))
             sem.acquire()
-            c.session.get(f"rta/many/agent{i + 1}/filter", zenoh.handlers.Callback(on_reply, on_done),
+            c.session.get(ServiceKeys("many").filter(f"agent{i + 1}"), zenoh.handlers.Callback(on_reply, on_done),
                           payload=body, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=5.0)
         done.wait(60)
         el = time.perf_counter() - t0
