@@ -657,6 +657,16 @@ def test_fmi3_load_errors(cwh3_path, tmp_path):
         FMUPropagator(_rezip(cwh3_path, tmp_path / "nobin.fmu", drop=("binaries/",)), state=CWH_STATE, inputs=CWH_INPUTS)
 
 
+def test_a_default_experiment_tolerance_reaches_the_setup_call(cwh_any_path, tmp_path):
+    """fmpy reads ``tolerance`` as text; fmi2SetupExperiment / fmi3EnterInitializationMode take a double."""
+    f = _edit_md(cwh_any_path, tmp_path / "tol.fmu", lambda s: s.replace('stepSize="1"/>', 'stepSize="1" tolerance="1e-6"/>'))
+    kw = dict(state=CWH_STATE, inputs=CWH_INPUTS, x0=X0)
+    with FMUPropagator(f, **kw) as p, FMUPropagator(cwh_any_path, **kw) as q:
+        assert p.model_description.defaultExperiment.tolerance == "1e-6"
+        assert np.array_equal(p.step(X0, [0.1, 0.0, 0.0], 1.0), q.step(X0, [0.1, 0.0, 0.0], 1.0))
+        assert np.array_equal(p.advance([0.1, 0.0, 0.0], 1.0), q.advance([0.1, 0.0, 0.0], 1.0))
+
+
 def test_fmi3_without_fmu_state_reinitialises(cwh3_path, tmp_path):
     f = _edit_md(cwh3_path, tmp_path / "nostate.fmu",
                  lambda s: s.replace('canGetAndSetFMUState="true"', 'canGetAndSetFMUState="false"')

@@ -66,7 +66,7 @@ def test_fmpy_reads_the_description_from_an_xml_file(tmp_path):
 
 def test_names_resolve_to_value_references_setters_and_start_values(tmp_path):
     m = resolved(fmi2_xml(tmp_path), state=["s", "v", "w"], inputs=["f"], outputs=["s"], parameters={"k": 4.0, "g": 1.0})
-    assert (m.fmi_version, m.model_identifier) == ("2.0", "plant")
+    assert (m.fmi_version, m.model_identifier, m.tolerance) == ("2.0", "plant", 1e-6)  # a float, not the XML text
     assert [v.valueReference for v in m.state] == [1, 2, 3]
     assert [v.valueReference for v in m.inputs] == [4]
     assert [v.valueReference for v in m.outputs] == [1]

@@ -167,9 +167,12 @@ class ResolvedModel:
 
     @property
     def tolerance(self) -> float | None:
-        """The default experiment's tolerance (``None``: not given)."""
+        """The default experiment's tolerance as a float (``None``: not given).
+
+        fmpy keeps the attribute's text; the FMI setup call takes a C double.
+        """
         de = self.description.defaultExperiment
-        return de.tolerance if de is not None else None
+        return None if de is None or de.tolerance is None else float(de.tolerance)
 
 
 def resolve(
