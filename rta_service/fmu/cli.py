@@ -30,18 +30,3 @@ def add_commands(subparsers) -> None:
                    help="FMI version: 2.0 (default; <model>.fmu) or 3.0 (<model>-fmi3.fmu, models with modelDescription3.xml)")
     b.add_argument("--force", action="store_true", help="rebuild even if the cached archive is up to date")
     b.set_defaults(func=_build)
-    _add_cosim_commands(subparsers)
-
-
-def _add_cosim_commands(subparsers) -> None:
-    """``cosim`` and ``demo`` live in :mod:`rta_service.cosim.cli`; registered here until the CLI lists that module."""
-    try:
-        from rta_service import cli as _cli
-
-        if "rta_service.cosim.cli" in getattr(_cli, "_COMMAND_MODULES", ()):
-            return
-    except ImportError:
-        pass
-    from rta_service.cosim.cli import add_commands
-
-    add_commands(subparsers)
