@@ -114,7 +114,7 @@ def reference(f, state, x, u, dt, p=None):
     def one(s, x, u, p):
         return f.step(s, x, u, dt, p)
 
-    fn = one if getattr(f, "_external", False) else jax.jit(one)
+    fn = one if f.runs_host_simulator else jax.jit(one)
     u_ref, s_ref, info = fn(state, x, u, f.params if p is None else p)
     return np.asarray(u_ref), s_ref, info
 
@@ -133,14 +133,14 @@ def test_jittered_dt_compiles_once_and_matches_a_filter_compiled_per_dt(name):
     xs, us = states(len(DTS))
     f.filter(xs[0], us[0], DTS[0])  # compiles (and the deferred backup program, where there is one)
     f.reset()
-    entries = len(f._compiled) + len(getattr(f, "_compiled_ext", {}))
+    entries = len(f._compiled)
     results, before = [], []
     with COUNTER as c:
         for x, u, dt in zip(xs, us, DTS):
             before.append(f.state)
             results.append(f.filter(x, u, dt))
     assert c.count == 0, f"{c.count} compilations for {len(DTS)} periods"
-    assert len(f._compiled) + len(getattr(f, "_compiled_ext", {})) == entries  # no entry per period
+    assert len(f._compiled) == entries  # no entry per period
     assert entries == 1 + ("fallback" in f._compiled)
     assert len({r.u.tobytes() for r in results}) > 1  # the calls really differ
     for k, (x, u, dt) in enumerate(zip(xs, us, DTS)):
@@ -184,7 +184,7 @@ def test_team_filter_compiles_once_across_periods():
         for i, p in enumerate([9.0, 9.5, 10.0]):
             u_ref, _, info = reference(base, before[k][i], x, U[i], DTS[k], p)
             assert_same(out[k][i], u_ref, info, base.constraint_names)
-            assert out[k][i].mode == rta.filters.base.MODE_NAMES[int(info.mode)]
+            assert out[k][i].mode == rta.filters.records.MODE_NAMES[int(info.mode)]
 
 
 def test_warmup_compiles_and_the_next_period_does_not():
@@ -255,4 +255,4 @@ def test_a_period_beyond_the_linear_series_range_is_still_exact():
         np.testing.assert_allclose(h_next, np.asarray(sys.discretize(dt)[0]) @ x + sys.discretize(dt)[1] @ u,
                                    rtol=1e-13, atol=1e-12)
     assert sorted(f._compiled) == ["step", "step_exact"]
-    assert f._dt_range[0] < 40.0
+    assert f._programs.dt_range[0] < 40.0

@@ -123,7 +123,7 @@ def _closed_loop(asif, x0, steps=300):
 
 
 def test_no_backup_cart_stays_at_the_wall_functional_form():
-    from rta_service.filters.base import MODE_NAMES
+    from rta_service.filters.records import MODE_NAMES
 
     asif = _cart_asif()
     X0 = jnp.asarray(CART_STARTS)

@@ -81,7 +81,7 @@ def test_object_form_runs_the_backup_as_a_second_program_with_the_same_result():
         u, st, info = step(st, x, u_des, 0.1)
         res = asif.filter(x, u_des, 0.1)
         np.testing.assert_allclose(res.u, u, atol=1e-12)
-        assert res.mode == rta.filters.base.MODE_NAMES[int(info.mode)]
+        assert res.mode == rta.filters.records.MODE_NAMES[int(info.mode)]
         assert res.intervening == bool(info.intervening)
         assert res.status == rta.status.STATUS_NAMES[int(info.status)]
         assert (res.fallback is not None) == bool(info.fallback)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import rta_service as rta
-from rta_service.filters.implicit import trajectory_sensitivities
+from rta_service.filters.trajectory import trajectory_sensitivities
 from conftest import WALL, double_integrator
 
 DT = 0.05

@@ -50,7 +50,7 @@ def expect_result(row: str, res: rta.FilterResult, lo=-1.0, hi=1.0) -> None:
 def expect_info(row: str, u, info: rta.FilterInfo) -> None:
     u = np.asarray(u)
     assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= 1.0), u
-    mode = rta.filters.base.MODE_NAMES[int(info.mode)]
+    mode = rta.filters.records.MODE_NAMES[int(info.mode)]
     expect(row, rta.status.STATUS_NAMES[int(info.status)], mode if bool(info.fallback) else None, mode)
 
 

@@ -13,18 +13,9 @@ from rta_service import small
 from rta_service import status as S
 from rta_service.backup import BackupController
 from rta_service.constraints import Constraint, InequalityRow, unique_names
-from rta_service.filters.base import (
-    MODE_FAIL_SAFE,
-    MODE_QP,
-    MODE_RELAXED,
-    SOURCE_NONE,
-    FilterInfo,
-    RTAFilter,
-    decide,
-    default_fail_safe,
-    is_intervening,
-    prepare_inputs,
-)
+from rta_service.filters.base import RTAFilter
+from rta_service.filters.fail_safe import decide, is_intervening, prepare_inputs
+from rta_service.filters.records import MODE_FAIL_SAFE, MODE_QP, MODE_RELAXED, SOURCE_NONE, FilterInfo
 from rta_service.filters.safety_qp import slack_layout, solve_safety_qp
 
 
@@ -74,7 +65,9 @@ class ExplicitASIF(RTAFilter):
         qp_options: keyword options for the QP backend.
     """
 
-    _object_form_defers_fallback = True  # the backup acts only when the QP fails
+    # The object form runs the fallback (the backup, or without one the relaxed QP: a second QP)
+    # as a second program, only when a decision failed: see RTAFilter's options.
+    _object_form_defers_fallback = True
 
     def __init__(
         self,
@@ -91,23 +84,15 @@ class ExplicitASIF(RTAFilter):
         probe_states=None,
         qp_options: dict | None = None,
     ):
-        self.system = system
-        self.constraints = tuple(constraints)
-        self.rows = tuple(rows)
-        if not self.constraints and not self.rows:
+        constraints, self.rows = tuple(constraints), tuple(rows)
+        if not constraints and not self.rows:
             raise ValueError("ExplicitASIF needs at least one constraint or row")
-        self._names = unique_names(self.constraints, "constraint")
+        self._setup(system, constraints, backup=backup, fail_safe=fail_safe, params=params,
+                    state_converter=state_converter, rta_state=rta_state, needs_backup=False, needs_constraints=False)
         self._labels = self._names + unique_names(self.rows, "row")
         if set(self._names) & {r.name for r in self.rows}:
             raise ValueError("constraint and row names must not overlap")
-        self.backup = backup
-        self.fail_safe = default_fail_safe(system) if fail_safe is None else np.broadcast_to(
-            np.asarray(fail_safe, dtype=np.float64), (system.m,)
-        )
         self.backend = backend
-        self.params = system.params if params is None else params
-        self.state_converter = state_converter
-        self.rta_state = rta_state
         self.qp_options = dict(qp_options or {})
         self._layout = slack_layout([c.slack_weight for c in self.constraints] + [None] * len(self.rows))
         self._relaxed_layout = slack_layout(
@@ -116,7 +101,6 @@ class ExplicitASIF(RTAFilter):
         )
         for c in self.constraints:
             c.check_relative_degree(system, self.params, declaration_probes(system.n, probe_states))
-        self._object_setup()
 
     def barrier_rows(self, state, x, p):
         """``(A, b, h, phi)``: the QP rows and the constraint values.
@@ -152,11 +136,6 @@ class ExplicitASIF(RTAFilter):
         A = jnp.where(enabled[:, None], A, 0.0)
         return A, b, h, phi
 
-    # The object form runs the fallback (the backup, or without one the relaxed QP) as a second
-    # program, only when a decision failed; see RTAFilter._object_form_defers_fallback.
-    def _defers(self) -> bool:
-        return self._object_form_defers_fallback
-
     @property
     def supports_deferred_fallback(self) -> bool:
         # Batched callers of ``step(..., defer_fallback=True)`` apply ``fallback_action(state, x, p)``,
@@ -188,16 +167,6 @@ class ExplicitASIF(RTAFilter):
         A, b, _, _ = self.barrier_rows(state, x_in, p)
         u, mode, _ = self._relaxed_or_fail_safe(u_in, A, b, finite, jnp.asarray(u_des, jnp.float64))
         return u, state, mode
-
-    def _flat_fallback_fn(self):
-        """The deferred fallback ``(state after the step, x, u_des, p) -> [state', u, mode, intervening]``."""
-
-        def flat_fallback(flat_state, x, u_des, p):
-            u, state, mode = self.fallback_action(self._unflatten_state(flat_state), x, p, u_des=u_des)
-            flags = jnp.stack([mode, is_intervening(u, u_des)]).astype(jnp.float64)
-            return jnp.concatenate([self._flat_state(state), u, flags])
-
-        return small.unroll_small_reductions(flat_fallback)
 
     def step(self, state, x, u_des, dt, p=None, *, defer_fallback=False):
         p = self.params if p is None else p

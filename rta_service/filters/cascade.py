@@ -8,7 +8,9 @@ import jax.numpy as jnp
 
 import rta_service._x64  # noqa: F401
 from rta_service import status as S
-from rta_service.filters.base import MODE_PRIMARY, FilterInfo, RTAFilter, is_intervening
+from rta_service.filters.base import RTAFilter
+from rta_service.filters.fail_safe import is_intervening
+from rta_service.filters.records import MODE_PRIMARY, FilterInfo
 
 
 class Cascade(RTAFilter):
@@ -19,6 +21,11 @@ class Cascade(RTAFilter):
     their parameters. Constraint names are reported as ``"<k>.<name>"``
     with ``k`` the member's position, so equal names in two members stay
     distinguishable.
+
+    It holds no constraints, backup or fail-safe of its own (each member
+    applies its own): it sets the shared attributes itself rather than
+    through ``_setup``, and overrides ``init``, ``constraint_values`` and
+    ``with_enabled`` to delegate to the members.
     """
 
     # members apply their own fallbacks: a caller cannot take the fallback over
@@ -39,7 +46,6 @@ class Cascade(RTAFilter):
         self.state_converter = state_converter
         self._names = tuple(f"{k}.{n}" for k, f in enumerate(self.filters) for n in f.constraint_names)
         self._labels = tuple(f"{k}.{n}" for k, f in enumerate(self.filters) for n in f.row_labels)
-        self._object_setup()
 
     def init(self, c0=None):
         c0 = (None,) * len(self.filters) if c0 is None else c0
@@ -72,6 +78,9 @@ class Cascade(RTAFilter):
             source=jnp.max(jnp.stack([i.source for i in infos])).astype(jnp.int32),
         )
         return u, tuple(states), info
+
+    def fallback_action(self, state, x, p=None, u_des=None):
+        raise TypeError("a Cascade's members apply their own fallbacks; it has no fallback action of its own")
 
     def constraint_values(self, x, p=None):
         p = self.params if p is None else p

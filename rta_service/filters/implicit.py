@@ -7,15 +7,13 @@ simulator) supplies the trajectory on the host and the JAX model supplies
 the sensitivities along it. When the external simulator fails, the JAX model
 stands in for that call and the decision says so (``trajectory``).
 
-Sensitivities ``Sj = ∂φj/∂x0`` come from forward-mode differentiation of the
-model's closed-loop step map, which is the variational equation
-``dS/dt = J S`` integrated by the same integrator with the same step as the
-trajectory (so they match finite differences of the rollout to rounding).
-Stateful backups are differentiated through their floating-point state.
+The sensitivities along the trajectory and the checks on an external one
+are in :mod:`~rta_service.filters.trajectory`.
 """
 
 from __future__ import annotations
 
+import abc
 from typing import Any, Callable, Sequence
 
 import jax
@@ -27,113 +25,24 @@ from rta_service import small
 from rta_service import status as S
 from rta_service.backup import BackupController
 from rta_service.constraints import Constraint, InequalityRow, unique_names
-from rta_service.filters.base import (
-    MODE_QP,
-    SOURCE_EXTERNAL,
-    SOURCE_JAX,
-    SOURCE_MODEL_FALLBACK,
-    FilterInfo,
-    constraint_values_at,
-    RTAFilter,
-    decide,
-    default_fail_safe,
-    pack_info,
-    prepare_inputs,
-)
+from rta_service.filters.base import RTAFilter, constraint_values_at
+from rta_service.filters.fail_safe import decide, prepare_inputs
+from rta_service.filters.records import MODE_QP, SOURCE_EXTERNAL, SOURCE_JAX, SOURCE_MODEL_FALLBACK, FilterInfo
 from rta_service.filters.safety_qp import SlackLayout, solve_safety_qp
 from rta_service.filters.simplex import switch_decision
-from rta_service.system import traced_dt
+from rta_service.filters.trajectory import (  # noqa: F401  (trajectory_sensitivities: also importable from here)
+    checked_external,
+    clipped_backup,
+    select_points,
+    trajectory_sensitivities,
+)
 from rta_service.propagators import Trajectory, check_sizes
 
 
-def trajectory_sensitivities(step, backup, system, xs, cs, dt, p):
-    """``S`` of shape ``(H+1, n, n)``: ``S[j] = ∂xs[j]/∂xs[0]`` along a given trajectory.
-
-    ``step(x, u, dt, p)`` is the JAX model; the backup's floating-point
-    state is part of the differentiated closed-loop map.
-    """
-    n = xs.shape[1]
-    leaves_all, treedef = jax.tree_util.tree_flatten(cs)
-    is_float = [jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.inexact) for leaf in leaves_all]
-    shapes = [jnp.asarray(leaf).shape[1:] for leaf in leaves_all]
-    sizes = [int(np.prod(s)) for s in shapes]
-
-    def flat_float(leaves):
-        parts = [jnp.ravel(leaf) for leaf, f in zip(leaves, is_float) if f]
-        return jnp.concatenate(parts) if parts else jnp.zeros(0)
-
-    def closed_loop(z, j):
-        x, cf = z[:n], z[n:]
-        leaves, off = [], 0
-        for leaf, f, shp, sz in zip(leaves_all, is_float, shapes, sizes):
-            if f:
-                leaves.append(cf[off : off + sz].reshape(shp))
-                off += sz
-            else:
-                leaves.append(leaf[j])
-        c = jax.tree_util.tree_unflatten(treedef, leaves)
-        u, c_next = backup(x, c, p)
-        x_next = step(x, system.clip(u), dt, p)
-        return jnp.concatenate([x_next, flat_float(jax.tree_util.tree_leaves(c_next))])
-
-    H = xs.shape[0] - 1
-    cf_all = jax.vmap(lambda j: flat_float([leaf[j] for leaf in leaves_all]))(jnp.arange(H + 1))
-    zs = jnp.concatenate([xs, cf_all], axis=1)
-    jac = jax.vmap(jax.jacfwd(closed_loop), in_axes=(0, 0))(zs[:-1], jnp.arange(H))
-    S0 = jnp.zeros((zs.shape[1], n)).at[:n, :n].set(jnp.eye(n))
-
-    def chain(Sj, Jj):
-        nxt = Jj @ Sj
-        return nxt, nxt
-
-    _, Ss = jax.lax.scan(chain, S0, jac)
-    return jnp.concatenate([S0[None], Ss])[:, :n, :]
-
-
-def _clipped(backup: BackupController, system) -> BackupController:
-    def fn(x, c, p):
-        u, c_next = backup(x, c, p)
-        return system.clip(u), c_next
-
-    return BackupController(fn, backup.init, backup.name)
-
-
-def _checked_external(traj: Trajectory, c_ref, H: int, n: int):
-    """``(xs, cs)`` of an external rollout that said ``ok``, or an exception saying why it is not one.
-
-    ``xs`` must be ``(H+1, n)`` and finite; ``cs`` must have the structure of
-    the filter's backup state, each leaf stacked to ``H+1`` and finite.
-    """
-    xs = np.asarray(traj.xs, dtype=np.float64)
-    if xs.shape != (H + 1, n):
-        raise ValueError(f"the propagator returned states of shape {xs.shape}, expected ({H + 1}, {n}) "
-                         f"({H} steps of a {n}-state system)")
-    if not np.isfinite(xs).all():
-        j = int(np.flatnonzero(~np.isfinite(xs).all(axis=1))[0])
-        raise FloatingPointError(f"the propagator said ok but returned a non-finite state at trajectory point {j}")
-    ref_leaves, ref_def = jax.tree_util.tree_flatten(c_ref)
-    leaves, tdef = jax.tree_util.tree_flatten(traj.cs)
-    if tdef != ref_def:
-        raise ValueError(f"the propagator returned backup states of structure {tdef}, expected {ref_def}")
-    for a, r in zip(leaves, ref_leaves):
-        a = np.asarray(a)
-        want = (H + 1,) + np.shape(r)
-        if a.shape != want:
-            raise ValueError(f"the propagator returned backup states of shape {a.shape}, expected {want}")
-        if np.issubdtype(a.dtype, np.inexact) and not np.isfinite(a).all():
-            raise FloatingPointError("the propagator said ok but returned non-finite backup states")
-    return xs, traj.cs
-
-
-def select_points(H: int, window: int, keep_min: int) -> tuple[int, int, int]:
-    """Row reduction sizes ``(first, k, total)``: the first ``first`` points, ``k`` minima, the final point."""
-    if H + 1 <= window + keep_min + 1:
-        return H + 1, 0, H + 1
-    return window, keep_min, window + keep_min + 1
-
-
 class _Implicit(RTAFilter):
-    """Shared set-up of the implicit filters (see the subclasses)."""
+    """What the implicit filters share: the set-up, and the backup trajectory (JAX, external, or the model
+    standing in). A subclass provides ``_start`` / ``_host_start`` (where the trajectory starts, in the
+    graph and on the host) and ``_core`` (the decision on a trajectory)."""
 
     def __init__(
         self,
@@ -151,14 +60,8 @@ class _Implicit(RTAFilter):
         state_converter: Callable | None = None,
         rta_state: Callable | None = None,
     ):
-        if backup is None:
-            raise ValueError(f"{type(self).__name__} needs a backup controller")
-        self.system = system
-        self.constraints = tuple(constraints)
-        if not self.constraints:
-            raise ValueError(f"{type(self).__name__} needs at least one constraint")
-        self._names = unique_names(self.constraints, "constraint")
-        self.backup = backup
+        self._setup(system, constraints, backup=backup, fail_safe=fail_safe, params=params,
+                    state_converter=state_converter, rta_state=rta_state, needs_backup=True, needs_constraints=True)
         self.backup_window = int(backup_window)
         if self.backup_window < 1:
             raise ValueError(f"backup_window must be >= 1 step, got {backup_window}")
@@ -173,18 +76,12 @@ class _Implicit(RTAFilter):
         check_sizes(self.model, system.n, system.m, "sensitivity model")
         self.last_propagator_error: BaseException | None = None
         self.backup_set = backup_set
-        self.fail_safe = default_fail_safe(system) if fail_safe is None else np.broadcast_to(
-            np.asarray(fail_safe, dtype=np.float64), (system.m,)
-        )
-        self.params = system.params if params is None else params
-        self.state_converter = state_converter
-        self.rta_state = rta_state
-        self._external = not getattr(self.propagator, "is_jax", False)
+        # An external propagator (not JAX) is a host simulator: the functional step runs it first.
+        self.runs_host_simulator = not getattr(self.propagator, "is_jax", False)
         self._rta_host = jax.jit(lambda x, p: self._to_rta(x, p))
         # External simulators get the backup with the system's bounds applied, as the JAX model
         # and the sensitivities see it, whether or not the simulator clips by itself.
-        self._host_backup = _clipped(backup, system)
-        self._compiled_ext: dict[float, Callable] = {}
+        self._host_backup = clipped_backup(backup, system)
 
     def _bdt(self, dt):
         return dt if self.backup_dt is None else self.backup_dt
@@ -193,9 +90,17 @@ class _Implicit(RTAFilter):
         return self.model.rollout(x0, self.backup, c0, self.backup_window, self._bdt(dt), p)
 
     # -- the trajectory: JAX, external, or the model standing in -----------
+    @abc.abstractmethod
     def _start(self, x, u_try, dt, p):
         """Where the backup trajectory starts (x for ASIF, the one-step prediction for Simplex)."""
-        raise NotImplementedError
+
+    @abc.abstractmethod
+    def _host_start(self, x, u_try, dt, p):
+        """``_start`` on the host, with the external propagator."""
+
+    @abc.abstractmethod
+    def _core(self, state, x, u_des, dt, p, ext, defer=False):
+        """The decision on the backup trajectory: ``step``'s, given the external ``(xs, cs, ok)`` or ``None``."""
 
     def _trajectory(self, state, x, u_try, dt, p, ext):
         """``(xs, cs, source)``; ``ext`` is ``None`` or an external ``(xs, cs, ok)``."""
@@ -222,7 +127,7 @@ class _Implicit(RTAFilter):
             traj = self.propagator.rollout(x0, self._host_backup, state.c, self.backup_window, self._bdt(dt), p)
             ok = bool(traj.ok)
             if ok:  # its word is not enough: shapes and finiteness, checked here
-                xs, cs = _checked_external(traj, state.c, self.backup_window, self.system.n)
+                xs, cs = checked_external(traj, state.c, self.backup_window, self.system.n)
         except Exception as exc:  # noqa: BLE001 - an external simulator may fail in any way
             self.last_propagator_error = exc
             ok = False
@@ -233,46 +138,23 @@ class _Implicit(RTAFilter):
             )
         return xs, cs, np.bool_(ok)
 
-    def _host_start(self, x, u_try, dt, p):
-        raise NotImplementedError
-
     # -- functional and object forms ----------------------------------------
     def step(self, state, x, u_des, dt, p=None, *, defer_fallback=False):
         """Functional step. Pure and jittable with a JAX propagator; with an external one it runs the
         simulator on the host first (not jittable)."""
         p = self.params if p is None else p
-        ext = self._host_trajectory(state, x, u_des, dt, p) if self._external else None
+        ext = self._host_trajectory(state, x, u_des, dt, p) if self.runs_host_simulator else None
         return self._core(state, x, u_des, dt, p, ext, defer_fallback)
 
-    def _run(self, dt, inputs, p):
-        if not self._external:
-            return super()._run(dt, inputs, p)
-        _, x, u_des, _ = self._split_inputs(inputs)
-        ext = self._host_trajectory(self.state, x, u_des, dt, p)  # the simulator gets the host float
-        fn = self._compiled_ext.get("step")
-        if fn is not None and dt <= self._dt_range[0]:
-            return fn(inputs, p, ext)
-        out = self._packed_ext()(inputs, p, ext)  # its first call traces it, which sets the range
-        if dt > self._dt_range[0]:  # beyond a LinearSystem series' range (rare): the exponential
-            out = self._packed_ext(exact=True)(inputs, p, ext)
-        return out
+    def _host_input(self, dt, inputs, p):
+        """The external trajectory for one object-form call (the simulator gets the host float ``dt``)."""
+        _, x, u_des, _ = self._packing.split_inputs(inputs)
+        return self._host_trajectory(self.state, x, u_des, dt, p)
 
-    def _packed_ext(self, exact=False):
-        """The compiled core on a host trajectory, one for every dt: the model's dt is the traced inputs[-1]."""
-        key = "step_exact" if exact else "step"
-        fn = self._compiled_ext.get(key)
-        if fn is None:
-
-            def packed(inputs, p, ext):
-                flat_state, x, u_des, dt_in = self._split_inputs(inputs)
-                with traced_dt(exact) as traced:
-                    u, state, info = self._core(self._unflatten_state(flat_state), x, u_des, dt_in, p, ext)
-                if not exact:
-                    self._dt_range[0] = min(self._dt_range[0], traced["limit"])
-                return jnp.concatenate([self._flat_state(state), pack_info(u, info)])
-
-            fn = self._compiled_ext[key] = jax.jit(small.unroll_small_reductions(packed))
-        return fn
+    def _object_core(self):
+        # With an external propagator the program is the core on the host trajectory (an input), and the
+        # model's dt is the traced one.
+        return self._core if self.runs_host_simulator else super()._object_core()
 
 
 class ImplicitSimplex(_Implicit):
@@ -301,7 +183,6 @@ class ImplicitSimplex(_Implicit):
         super().__init__(system, constraints, backup, **kw)
         self.latch_steps = int(latch_steps)
         self._labels = self._names + (("backup_set",) if self.backup_set is not None else ())
-        self._object_setup()
 
     def _start(self, x, u_try, dt, p):
         return self.model.step(x, u_try, dt, p)
@@ -403,7 +284,6 @@ class ImplicitASIF(_Implicit):
                 sel[i, s_idx] = 1.0
         self._layout = SlackLayout(sel, np.asarray(slack_weights, dtype=np.float64))
         self._labels = tuple(labels)
-        self._object_setup()
 
     def _start(self, x, u_try, dt, p):
         return x

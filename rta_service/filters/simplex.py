@@ -6,25 +6,16 @@ from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 import rta_service._x64  # noqa: F401
 from rta_service import small
 from rta_service import status as S
 from rta_service.backup import BackupController
-from rta_service.constraints import Constraint, unique_names
+from rta_service.constraints import Constraint
+from rta_service.filters.base import RTAFilter, constraint_values_at
+from rta_service.filters.fail_safe import decide, prepare_inputs
+from rta_service.filters.records import MODE_BACKUP, MODE_PRIMARY, SOURCE_NONE, FilterInfo
 from rta_service.propagators import check_sizes
-from rta_service.filters.base import (
-    MODE_BACKUP,
-    MODE_PRIMARY,
-    SOURCE_NONE,
-    constraint_values_at,
-    FilterInfo,
-    RTAFilter,
-    decide,
-    default_fail_safe,
-    prepare_inputs,
-)
 
 
 def switch_decision(system, state, backup, unsafe_now, u_des_clipped, x, p, latch_steps):
@@ -76,26 +67,13 @@ class ExplicitSimplex(RTAFilter):
         state_converter: Callable | None = None,
         rta_state: Callable | None = None,
     ):
-        if backup is None:
-            raise ValueError("ExplicitSimplex needs a backup controller")
-        self.system = system
-        self.constraints = tuple(constraints)
-        if not self.constraints:
-            raise ValueError("ExplicitSimplex needs at least one constraint")
-        self._names = self._labels = unique_names(self.constraints, "constraint")
-        self.backup = backup
+        self._setup(system, constraints, backup=backup, fail_safe=fail_safe, params=params,
+                    state_converter=state_converter, rta_state=rta_state, needs_backup=True, needs_constraints=True)
         self.latch_steps = int(latch_steps)
         self.propagator = system if propagator is None else propagator
         if not getattr(self.propagator, "is_jax", False):
             raise ValueError("ExplicitSimplex needs a JAX propagator (is_jax = True)")
         check_sizes(self.propagator, system.n, system.m, "propagator")
-        self.fail_safe = default_fail_safe(system) if fail_safe is None else np.broadcast_to(
-            np.asarray(fail_safe, dtype=np.float64), (system.m,)
-        )
-        self.params = system.params if params is None else params
-        self.state_converter = state_converter
-        self.rta_state = rta_state
-        self._object_setup()
 
     def step(self, state, x, u_des, dt, p=None, *, defer_fallback=False):
         p = self.params if p is None else p

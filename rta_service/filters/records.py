@@ -1,0 +1,250 @@
+"""What a filter hands back and carries: the decision codes and records, and the object form's packed layout.
+
+* ``MODE_*`` / ``SOURCE_*``: small integer codes, so they live inside jitted code;
+* :class:`FilterInfo`: the functional ``step``'s decision record (a pytree of arrays);
+* :class:`FilterResult`: ``rta.filter``'s decision record (Python values, names instead of codes);
+* :class:`FilterState`: the state a filter carries between steps;
+* :class:`PackedLayout`: where each of these lies in the object form's flat float64 vectors, the one
+  place that knows the offsets (packing in the graph, unpacking on the host, the deferred fallback's
+  patch, the "failed" flag).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import rta_service._x64  # noqa: F401
+from rta_service import status as S
+
+# Which action a decision used.
+MODE_PRIMARY = 0  # the desired command (possibly clipped to the bounds)
+MODE_QP = 1  # the QP's minimally modified command
+MODE_BACKUP = 2  # the backup controller
+MODE_FAIL_SAFE = 3  # the configured fail-safe action
+MODE_RELAXED = 4  # no backup: the least-violating action (the QP relaxed with slack on its rows)
+MODE_NAMES = {MODE_PRIMARY: "primary", MODE_QP: "qp", MODE_BACKUP: "backup", MODE_FAIL_SAFE: "fail_safe",
+              MODE_RELAXED: "relaxed"}
+
+# Where a backup trajectory came from.
+SOURCE_NONE = 0  # the filter uses no trajectory
+SOURCE_JAX = 1  # the JAX propagator
+SOURCE_EXTERNAL = 2  # an external simulator (FMU, ...)
+SOURCE_MODEL_FALLBACK = 3  # the external simulator failed; the JAX model was used for this call
+SOURCE_NAMES = {SOURCE_NONE: None, SOURCE_JAX: "jax", SOURCE_EXTERNAL: "external", SOURCE_MODEL_FALLBACK: "model_fallback"}
+
+
+class InvalidInputError(ValueError):
+    """Raised by ``rta.filter`` for a state or command of the wrong shape, or containing NaN/inf.
+
+    The functional ``step`` reports the same condition as status
+    ``"invalid_input"`` and returns the fail-safe action instead.
+    """
+
+
+class FilterInfo(NamedTuple):
+    """The decision record of a functional ``step`` (a pytree of arrays).
+
+    Attributes:
+        intervening: ``‖u − u_des‖ > ε``.
+        active: bool per reported QP row (see ``row_labels``).
+        h: each constraint's value h at ``x``.
+        phi: each constraint's monitoring value φ at ``x``.
+        status: a code from :mod:`rta_service.status`.
+        fallback: the backup or fail-safe action replaced a failed decision.
+        mode: which action was used (``MODE_*``).
+        points: per reported row, the backup-trajectory point it was built
+            at (implicit filters), or -1.
+        source: for trajectory filters, where the backup trajectory came
+            from (``SOURCE_*``); ``SOURCE_NONE`` otherwise.
+    """
+
+    intervening: jax.Array
+    active: jax.Array
+    h: jax.Array
+    phi: jax.Array
+    status: jax.Array
+    fallback: jax.Array
+    mode: jax.Array
+    points: jax.Array
+    source: jax.Array
+
+
+@dataclass(slots=True)
+class FilterResult:
+    """One decision of ``rta.filter``.
+
+    Attributes:
+        u: the safe action (numpy); always within the control bounds.
+        intervening: whether ``u`` differs from the desired command.
+        active: names of the active constraint rows.
+        values: constraint name -> h at the current state.
+        phi: constraint name -> φ (monitoring value) at the current state.
+        status: ``"ok"`` when the filter's own answer was used; otherwise the
+            reason it could not be (``"infeasible"``, ``"solver_failed"``,
+            ``"nonfinite"``, ``"verify_failed"``, ``"invalid_input"``).
+        fallback: ``None``, or ``"backup"`` / ``"relaxed"`` / ``"fail_safe"``:
+            the action that replaced a failed decision. ``"relaxed"`` (explicit
+            ASIF without a backup): the least-violating action, the QP with
+            slack on its rows (least violation first, then closest to the
+            desired command), within the bounds; ``status`` still names why
+            the QP itself failed.
+        mode: ``"primary"``, ``"qp"``, ``"backup"``, ``"relaxed"`` or ``"fail_safe"``.
+        trajectory: for implicit filters, where the backup trajectory came
+            from: ``"jax"``, ``"external"``, or ``"model_fallback"`` when an
+            external simulator failed and the JAX model stood in; else ``None``.
+    """
+
+    u: np.ndarray
+    intervening: bool
+    active: tuple[str, ...]
+    values: dict[str, float]
+    phi: dict[str, float]
+    status: str
+    fallback: str | None
+    mode: str
+    trajectory: str | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "u": self.u.tolist(),
+            "intervening": self.intervening,
+            "active": list(self.active),
+            "values": self.values,
+            "phi": self.phi,
+            "status": self.status,
+            "fallback": self.fallback,
+            "mode": self.mode,
+            "trajectory": self.trajectory,
+        }
+
+
+class FilterState(NamedTuple):
+    """State a filter carries between steps (a pytree).
+
+    Attributes:
+        enabled: bool per constraint; disabled constraints are not enforced.
+        c: the backup controller's state.
+        latch: steps left on the backup (Simplex latching); unused by ASIF.
+    """
+
+    enabled: jax.Array
+    c: Any
+    latch: jax.Array
+
+
+def initial_state(constraints, backup, c0=None) -> FilterState:
+    """Constraints enabled as declared, the backup's initial state (or ``c0``), no latch."""
+    enabled = jnp.asarray([c.enabled for c in constraints], dtype=bool).reshape(len(constraints))
+    if c0 is None:
+        c0 = backup.initial_state() if backup is not None else ()
+    return FilterState(enabled=enabled, c=c0, latch=jnp.int32(0))
+
+
+class PackedLayout:
+    """The object form's flat float64 vectors, and every offset in them.
+
+    The object form moves one vector each way per call (each device transfer
+    costs microseconds)::
+
+        inputs   [state (k) | x (n) | u_des (m) | dt]
+        output   [state' (k) | u (m) | intervening, status, fallback, mode, source
+                  | active (r) | points (r) | h (c) | φ (c)]
+        fallback [state' (k) | u (m) | mode, intervening]
+
+    with ``k`` the flat filter state's size, ``r`` the reported rows and ``c``
+    the constraints. A team's vectors stack N agents' states, commands and
+    outputs (:meth:`split_team_inputs`; outputs one row per agent). Flags and
+    codes are exact small floats (bool/int -> float64), so ``== 1.0`` and a
+    float key into ``MODE_NAMES`` (1.0 == 1) read them back exactly.
+    """
+
+    __slots__ = ("state_size", "n", "m", "row_labels", "constraint_names", "state", "u", "failed",
+                 "_flags", "_active", "_points", "_h", "_phi")
+
+    def __init__(self, state_size: int, n: int, m: int, row_labels, constraint_names):
+        k, r, c = int(state_size), len(row_labels), len(constraint_names)
+        self.state_size, self.n, self.m = k, int(n), int(m)
+        self.row_labels, self.constraint_names = tuple(row_labels), tuple(constraint_names)
+        o = k + m  # the five flags and codes start here
+        self.state = slice(0, k)
+        self.u = slice(k, o)
+        self.failed = o + 2  # the fallback flag: 1.0 where the decision failed
+        self._flags = slice(o, o + 5)
+        o += 5
+        self._active, self._points = slice(o, o + r), slice(o + r, o + 2 * r)
+        o += 2 * r
+        self._h, self._phi = slice(o, o + c), slice(o + c, o + 2 * c)
+
+    # -- inputs (in the graph) ------------------------------------------------
+    def split_inputs(self, inputs):
+        """``inputs`` -> ``(flat state, x, u_des, dt)``."""
+        k, n = self.state_size, self.n
+        return inputs[:k], inputs[k : k + n], inputs[k + n : -1], inputs[-1]
+
+    def split_team_inputs(self, inputs, agents: int):
+        """``[N flat states, x, N u_des, dt]`` -> ``(states (N, k), x, u_des (N, m), dt)``."""
+        N, k, n, m = agents, self.state_size, self.n, self.m
+        return (inputs[: N * k].reshape(N, k), inputs[N * k : N * k + n], inputs[N * k + n : -1].reshape(N, m),
+                inputs[-1])
+
+    # -- outputs (in the graph) -----------------------------------------------
+    @staticmethod
+    def pack(flat_state, u, info: FilterInfo) -> jax.Array:
+        """The output vector of one step."""
+        flags = jnp.stack([info.intervening, info.status, info.fallback, info.mode, info.source]).astype(jnp.float64)
+        return jnp.concatenate([flat_state, u, flags, info.active.astype(jnp.float64), info.points.astype(jnp.float64),
+                                info.h, info.phi])
+
+    @staticmethod
+    def pack_fallback(flat_state, u, mode, intervening) -> jax.Array:
+        """The fallback program's vector: the state and action a failed decision gets instead."""
+        return jnp.concatenate([flat_state, u, jnp.stack([mode, intervening]).astype(jnp.float64)])
+
+    # -- the deferred fallback (host) -----------------------------------------
+    def fallback_inputs(self, inputs: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """The fallback program's inputs: ``inputs`` with the state the step left (``out``'s, each agent's)."""
+        fb = inputs.copy()
+        states = out[..., self.state]
+        fb[: states.size] = states.ravel()
+        return fb
+
+    def patch_fallback(self, out: np.ndarray, fb: np.ndarray) -> None:
+        """Write a fallback vector ``fb`` over the output ``out``, in place (rows broadcast)."""
+        o = self.u.stop
+        out[..., :o] = fb[..., :o]  # state' and u
+        out[..., o] = fb[..., o + 1]  # intervening
+        out[..., o + 3] = fb[..., o]  # mode
+
+    # -- the decision record (host) --------------------------------------------
+    def result(self, vals: list, u: np.ndarray) -> FilterResult:
+        """The :class:`FilterResult` of one output vector, given as a list, and its action ``u``."""
+        # List slicing: per-element numpy access costs more than the rest together.
+        intervening, status, fallback, mode, source = vals[self._flags]
+        act = vals[self._active]
+        if 1.0 in act:
+            labels, pts = self.row_labels, vals[self._points]
+            active = tuple(
+                labels[i] if pts[i] < 0 else f"{labels[i]}@{int(pts[i])}" for i, a in enumerate(act) if a == 1.0
+            )
+        else:
+            active = ()
+        h, phi = vals[self._h], vals[self._phi]
+        names = self.constraint_names
+        values = dict(zip(names, h))
+        mode_name = MODE_NAMES[mode]
+        return FilterResult(
+            u,
+            intervening == 1.0,
+            active,
+            values,
+            values.copy() if h == phi else dict(zip(names, phi)),  # φ defaults to h
+            S.STATUS_NAMES[status],
+            mode_name if fallback == 1.0 else None,
+            mode_name,
+            SOURCE_NAMES[source],
+        )
