@@ -16,29 +16,16 @@ from __future__ import annotations
 
 import weakref
 from collections import OrderedDict
-from typing import Any, Callable, NamedTuple, Protocol, runtime_checkable
+from typing import Any, Callable, Protocol, runtime_checkable
 
+import jax
 import numpy as np
 
 import rta_service._x64  # noqa: F401
-
-
-class Trajectory(NamedTuple):
-    """A backup trajectory.
-
-    Attributes:
-        xs: states, shape ``(horizon_steps + 1, n)``; ``xs[0] == x0``.
-        cs: backup-controller states at each point (pytree, leading axis
-            ``horizon_steps + 1``; ``cs[0] == c0``).
-        us: backup controls applied, shape ``(horizon_steps, m)``.
-        ok: scalar bool; ``False`` when an external simulator failed during
-            the rollout (the filter then falls back to its JAX model).
-    """
-
-    xs: Any
-    cs: Any
-    us: Any
-    ok: Any
+# Trajectory is defined below both this module and the system models (they build it too); it is
+# importable from here as before.
+from rta_service.stepping import Trajectory, rk4_step, rollout_with
+from rta_service.system import ControlAffineSystem, LinearSystem
 
 
 @runtime_checkable
@@ -133,8 +120,6 @@ def jitted_backup(backup) -> Callable:
     per = backup_cache(backup)
     fn = per.get("jit")
     if fn is None:
-        import jax
-
         call = weak_callable(backup)
         fn = per["jit"] = jax.jit(lambda x, c, p: call(x, c, p))
     return fn
@@ -158,8 +143,6 @@ class RK4Propagator(_SystemSizes):
     is_jax = True
 
     def __init__(self, system, substeps: int = 4):
-        from rta_service.system import ControlAffineSystem
-
         if not isinstance(system, ControlAffineSystem):
             raise TypeError("RK4Propagator needs a ControlAffineSystem")
         if substeps < 1:
@@ -168,13 +151,9 @@ class RK4Propagator(_SystemSizes):
         self.substeps = int(substeps)
 
     def step(self, x, u, dt, p=None):
-        from rta_service.system import rk4_step
-
         return rk4_step(self.system, x, u, dt, self.system.params if p is None else p, self.substeps)
 
     def rollout(self, x0, backup, c0, horizon_steps: int, dt, p=None) -> Trajectory:
-        from rta_service.system import rollout_with
-
         return rollout_with(self.step, self.system, x0, backup, c0, horizon_steps, dt, p)
 
 
@@ -184,8 +163,6 @@ class ExactLinearPropagator(_SystemSizes):
     is_jax = True
 
     def __init__(self, system):
-        from rta_service.system import LinearSystem
-
         if not isinstance(system, LinearSystem):
             raise TypeError("ExactLinearPropagator needs a LinearSystem")
         self.system = system
@@ -232,8 +209,6 @@ class ExternalPropagator:
         return jitted_backup(backup)
 
     def rollout(self, x0, backup, c0, horizon_steps: int, dt, p) -> Trajectory:
-        import jax
-
         fn = self._backup_fn(backup)
         x = np.asarray(x0, dtype=np.float64)
         n_known = getattr(self, "n", None)

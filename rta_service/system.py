@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -11,7 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import rta_service._x64  # noqa: F401
-from rta_service.propagators import Trajectory
+from rta_service.stepping import Trajectory, rk4_step, rollout_with
+from rta_service.zoh import exponential_for_traced_dt, phi1_matrices, phi1_range, phi1_step, zoh_exponential, zoh_matrices
+from rta_service.zoh import traced_dt  # noqa: F401  (the filters' programs import it from here)
 
 DynamicsFn = Callable[[jax.Array, Any], jax.Array]
 
@@ -119,112 +120,6 @@ class ControlAffineSystem:
         return rollout_with(self.step, self, x0, backup, c0, horizon_steps, dt, p)
 
 
-def rk4_step(system, x, u, dt, p, substeps: int):
-    """Classical RK4 over ``substeps`` equal sub-intervals with ``u`` held constant."""
-    h = dt / substeps
-
-    def one(x, _):
-        k1 = system.xdot(x, u, p)
-        k2 = system.xdot(x + 0.5 * h * k1, u, p)
-        k3 = system.xdot(x + 0.5 * h * k2, u, p)
-        k4 = system.xdot(x + h * k3, u, p)
-        return x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4), None
-
-    x, _ = jax.lax.scan(one, jnp.asarray(x, jnp.float64), None, length=substeps)
-    return x
-
-
-def rollout_with(step, system, x0, backup, c0, horizon_steps, dt, p) -> Trajectory:
-    """Roll ``backup`` forward with any JAX ``step(x, u, dt, p)``; controls are clipped to the bounds."""
-    p = system.params if p is None else p
-
-    def body(carry, _):
-        x, c = carry
-        u, c_next = backup(x, c, p)
-        u = system.clip(u)
-        x_next = step(x, u, dt, p)
-        return (x_next, c_next), (x_next, c_next, u)
-
-    x0 = jnp.asarray(x0, jnp.float64)
-    _, (xs, cs, us) = jax.lax.scan(body, (x0, c0), None, length=horizon_steps)
-    xs = jnp.concatenate([x0[None], xs])
-    cs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([jnp.asarray(a)[None], b]), c0, cs)
-    return Trajectory(xs=xs, cs=cs, us=us, ok=jnp.array(True))
-
-
-def _zoh_matrices(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretisation via the augmented matrix exponential."""
-    n, m = B.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n] = A
-    M[:n, n:] = B
-    with jax.ensure_compile_time_eval():  # may be first called while tracing: compute eagerly
-        E = np.asarray(jax.scipy.linalg.expm(jnp.asarray(M * dt)))
-    return E[:n, :n], E[:n, n:]
-
-
-# Programs that take dt as a traced input collect here, while they are traced, the largest dt
-# their LinearSystems' series are exact for ("limit"), and say whether to take the matrix
-# exponential instead ("exact"): see ``traced_dt``.
-_DT_TRACES: list[dict] = []
-
-
-class traced_dt:
-    """Context for tracing a program whose ``dt`` is an input: ``with traced_dt(exact) as t: ...``.
-
-    Afterwards ``t["limit"]`` is the largest ``dt`` the program is exact for (``inf`` when no
-    LinearSystem saw a traced ``dt``); with ``exact=True`` LinearSystems take the matrix
-    exponential in the graph, exact for every ``dt``.
-    """
-
-    def __init__(self, exact: bool = False):
-        self.state = {"limit": math.inf, "exact": bool(exact)}
-
-    def __enter__(self) -> dict:
-        _DT_TRACES.append(self.state)
-        return self.state
-
-    def __exit__(self, *exc) -> None:
-        _DT_TRACES.remove(self.state)
-
-
-_PHI_TERMS = 12  # powers of A·dt in the series for a traced dt
-_PHI_TOL = 2.0**-56  # its truncation bound: below float64 rounding
-
-
-def _phi1_range(A: np.ndarray, terms: int = _PHI_TERMS, tol: float = _PHI_TOL) -> tuple[int, float]:
-    """``(q, dt_max)``: ``φ1(A·dt) = Σ_k (A·dt)^k / (k+1)!`` truncated after ``(A·dt)^q`` is exact to
-    rounding for every ``0 < dt ≤ dt_max``.
-
-    The tail after ``k = q`` is at most ``‖A^(q+1)‖ dt^(q+1) / (q+2)! · exp(‖A‖ dt)`` (1-norms); a
-    nilpotent ``A`` (integrators) ends the series exactly, ``dt_max = inf``.
-    """
-    n = A.shape[0]
-    power, norms = np.eye(n), []
-    for k in range(1, terms + 2):
-        power = power @ A
-        norms.append(float(np.abs(power).sum(axis=0).max()))  # ‖A^k‖₁
-        if norms[-1] == 0.0:
-            return k - 1, math.inf
-    q, a1, aq = terms, norms[0], norms[terms]
-
-    def log_tail(dt):
-        return math.log(aq) + (q + 1) * math.log(dt) - math.lgamma(q + 3) + a1 * dt
-
-    lo, hi = 0.0, 1.0
-    while log_tail(hi) <= math.log(tol) and hi < 1e300:
-        lo, hi = hi, hi * 2.0
-    if lo == 0.0:
-        lo = hi
-        while log_tail(lo) > math.log(tol) and lo > 1e-300:
-            lo *= 0.5
-        hi = 2.0 * lo
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if log_tail(mid) <= math.log(tol) else (lo, mid)
-    return q, lo
-
-
 class LinearSystem(ControlAffineSystem):
     """``ẋ = A x + B u`` with the exact zero-order-hold discretisation as its propagator.
 
@@ -232,15 +127,14 @@ class LinearSystem(ControlAffineSystem):
     system); the discretisation for a given ``dt`` is computed once and
     cached, so ``step`` is a matrix-vector product. Inside jit with a traced
     ``dt`` (the object form passes the control period as an input, so a
-    jittering period does not recompile) the same matrices come from
-    ``Ad = I + dt·φ1(A·dt)·A``, ``Bd = dt·φ1(A·dt)·B`` with
-    ``φ1(X) = Σ X^k/(k+1)!`` summed by Horner's rule over a few small matrix
-    products, and ``step`` applies the same series to ``ẋ`` by matrix-vector
+    jittering period does not recompile) the same matrices come from the
+    ``φ1`` series, and ``step`` applies the series to ``ẋ`` by matrix-vector
     products (they fuse into few kernels). The series is truncated where its
     tail is below float64 rounding for this ``A`` (every ``dt`` for a
     nilpotent ``A``); the object form, told that range while it traces
-    (:class:`traced_dt`), runs a second program that takes the matrix
-    exponential for a ``dt`` beyond it.
+    (:class:`~rta_service.zoh.traced_dt`), runs a second program that takes
+    the matrix exponential for a ``dt`` beyond it. Both are in
+    :mod:`rta_service.zoh`.
     """
 
     def __init__(self, A, B, u_min=None, u_max=None, params=None):
@@ -263,60 +157,37 @@ class LinearSystem(ControlAffineSystem):
         object.__setattr__(self, "A", A)
         object.__setattr__(self, "B", B)
         object.__setattr__(self, "_zoh_cache", {})
-        object.__setattr__(self, "_phi1", _phi1_range(A))
+        object.__setattr__(self, "_phi1", phi1_range(A))  # (terms, largest dt the series is exact for)
 
     def discretize(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """``(Ad, Bd)`` with ``x⁺ = Ad x + Bd u`` exactly for a zero-order hold of ``dt``."""
         key = float(dt)
         if key not in self._zoh_cache:
-            self._zoh_cache[key] = _zoh_matrices(self.A, self.B, key)
+            self._zoh_cache[key] = zoh_matrices(self.A, self.B, key)
         return self._zoh_cache[key]
 
-    @staticmethod
-    def _static_dt(dt) -> bool:
-        return isinstance(dt, (int, float, np.floating))
+    def _how(self, dt) -> str:
+        """How to discretise for this ``dt``: ``"table"`` (a number: :meth:`discretize`'s cache),
+        ``"exponential"`` or ``"series"`` (a traced ``dt``: see :func:`~rta_service.zoh.exponential_for_traced_dt`)."""
+        if isinstance(dt, (int, float, np.floating)):
+            return "table"
+        return "exponential" if exponential_for_traced_dt(self._phi1[1]) else "series"
 
-    def _expm_matrices(self, dt):
-        n, m = self.B.shape  # the exponential of the augmented matrix, in the graph
-        M = jnp.zeros((n + m, n + m)).at[:n, :n].set(self.A).at[:n, n:].set(self.B)
-        E = jax.scipy.linalg.expm(M * dt)
-        return E[:n, :n], E[:n, n:]
-
-    def _traced_exact(self) -> bool:
-        """For a traced dt: whether to take the exponential rather than the series. Inside the object
-        form's programs (:class:`traced_dt`) the series' range is reported and the exponential is
-        used only beyond it; anywhere else (a user's own jit with a traced dt) always."""
-        if _DT_TRACES:
-            _DT_TRACES[-1]["limit"] = min(_DT_TRACES[-1]["limit"], self._phi1[1])
-            return _DT_TRACES[-1]["exact"]
-        return True  # a traced dt outside the object form: nothing checks its range, so be exact
-
-    def _matrices(self, dt):
-        if self._static_dt(dt):
+    def _matrices(self, dt, how: str):
+        if how == "table":
             Ad, Bd = self.discretize(float(dt))
             return jnp.asarray(Ad), jnp.asarray(Bd)
-        if self._traced_exact():
-            return self._expm_matrices(dt)
-        dt = jnp.asarray(dt, jnp.float64)
-        A, B, eye = jnp.asarray(self.A), jnp.asarray(self.B), jnp.eye(self.A.shape[0])
-        P = eye  # Ad = I + dt·φ1(A dt)·A, Bd = dt·φ1(A dt)·B
-        for k in range(self._phi1[0], 0, -1):
-            P = eye + (dt / (k + 1)) * (A @ P)
-        return eye + dt * (P @ A), dt * (P @ B)
+        if how == "exponential":
+            return zoh_exponential(self.A, self.B, dt)
+        return phi1_matrices(self.A, self.B, dt, self._phi1[0])
 
     def step(self, x, u, dt, p=None):
-        if self._static_dt(dt) or self._traced_exact():
-            Ad, Bd = self._matrices(dt)
-            return Ad @ x + Bd @ u
-        dt = jnp.asarray(dt, jnp.float64)
-        x, u = jnp.asarray(x, jnp.float64), jnp.asarray(u, jnp.float64)
-        A, B = jnp.asarray(self.A), jnp.asarray(self.B)
-        w = A @ x + B @ u  # x + dt·φ1(A dt)·ẋ: matrix-vector products only (they fuse)
-        y = w
-        for k in range(self._phi1[0], 0, -1):
-            y = w + (dt / (k + 1)) * (A @ y)
-        return x + dt * y
+        how = self._how(dt)
+        if how == "series":  # no matrices: the series applied to ẋ by matrix-vector products
+            return phi1_step(self.A, self.B, x, u, dt, self._phi1[0])
+        Ad, Bd = self._matrices(dt, how)
+        return Ad @ x + Bd @ u
 
     def rollout(self, x0, backup, c0, horizon_steps: int, dt, p=None) -> Trajectory:
-        Ad, Bd = self._matrices(dt)
+        Ad, Bd = self._matrices(dt, self._how(dt))
         return rollout_with(lambda x, u, dt, p: Ad @ x + Bd @ u, self, x0, backup, c0, horizon_steps, dt, p)

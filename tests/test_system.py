@@ -97,3 +97,52 @@ def test_exact_discretisation_first_requested_inside_a_trace():
     s = rta.LinearSystem([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]])
     x = jax.jit(lambda x: s.step(x, jnp.ones(1), 0.1))(jnp.zeros(2))
     np.testing.assert_allclose(x, [0.005, 0.1], rtol=1e-12)
+
+
+def test_the_stepping_modules_sit_below_the_models_and_propagators():
+    """system and propagators share Trajectory and the stepping through modules that import neither
+    (no import circle between them, no imports inside functions to hide one)."""
+    import ast
+    from pathlib import Path
+
+    import rta_service
+    from rta_service import propagators, stepping, system, zoh
+
+    def imported(path):
+        tree = ast.parse(Path(path).read_text())
+        top, inner = set(), set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                (top if node in tree.body else inner).add(node.module)
+            elif isinstance(node, ast.Import):
+                (top if node in tree.body else inner).update(a.name for a in node.names)
+        return top, inner
+
+    ours = {"rta_service.system", "rta_service.propagators", "rta_service.stepping", "rta_service.zoh"}
+    for mod in (stepping, zoh):
+        top, inner = imported(mod.__file__)
+        assert not (top | inner) & ours, mod.__name__
+    assert not imported(system.__file__)[0] & {"rta_service.propagators"}
+    for mod in (system, propagators):
+        assert not imported(mod.__file__)[1] & ours, f"{mod.__name__} imports inside a function"
+    # the names others import keep their meaning
+    assert rta_service.Trajectory is propagators.Trajectory is system.Trajectory is stepping.Trajectory
+    assert system.traced_dt is zoh.traced_dt
+    assert system.rk4_step is propagators.rk4_step is stepping.rk4_step
+
+
+def test_one_exponential_for_a_fixed_and_a_traced_dt():
+    """The table (a number dt) and the in-graph exponential (a traced dt) are one computation."""
+    from rta_service.zoh import zoh_exponential
+
+    A = np.array([[-0.3, 2.0, 0.1], [-1.0, -0.2, 0.0], [0.5, 0.0, -4.0]])
+    B = np.array([[1.0, 0.0], [0.0, 1.0], [0.3, -0.2]])
+    s = rta.LinearSystem(A, B)
+    for dt in (0.1, 2.5):
+        Ad, Bd = s.discretize(dt)
+        eager = zoh_exponential(A, B, dt)
+        np.testing.assert_array_equal(Ad, eager[0])
+        np.testing.assert_array_equal(Bd, eager[1])
+        M = np.zeros((5, 5))
+        M[:3, :3], M[:3, 3:] = A, B
+        np.testing.assert_allclose(np.hstack([Ad, Bd]), scipy.linalg.expm(M * dt)[:3], rtol=1e-9, atol=1e-11)
