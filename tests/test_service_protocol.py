@@ -237,7 +237,7 @@ def test_internal_error_reply_uses_the_agents_backup_action():
     assert np.max(np.abs(expect)) > 0.1  # distinguishable from the zero fail-safe
     np.testing.assert_allclose(reply["u"], expect, rtol=1e-12, atol=1e-12)
     # a backup that cannot be computed (non-finite, or raising): the scenario fail-safe, in bounds
-    from rta_service.filters.base import MODE_BACKUP
+    from rta_service.filters.records import MODE_BACKUP
 
     rt.rta.fallback_action = lambda *a, **k: (np.full(2, np.nan), None, MODE_BACKUP)
     ok, body, enc = host.handle_filter(agent, P.dumps(P.filter_request(1, 1.0, x, [0.3, 0.3], 1.0)), P.JSON)

@@ -24,16 +24,9 @@ import numpy as np
 
 import rta_service._x64  # noqa: F401
 from rta_service.constraints import unique_names
-# Besides what this module uses, the records, codes and rules code outside the filters has long
-# imported from here (the service, the simulation runner, tests) stay importable from here.
-from rta_service.filters.fail_safe import (  # noqa: F401
-    INTERVENTION_EPS,
-    decide,
-    default_fail_safe,
+from rta_service.filters.fail_safe import (
     fail_safe_action,
     fail_safe_vector,
-    is_intervening,
-    prepare_inputs,
 )
 from rta_service.filters.object_form import (
     FlatState,
@@ -46,18 +39,7 @@ from rta_service.filters.object_form import (
     raise_if_nonfinite,
     with_fallback,
 )
-from rta_service.filters.records import (  # noqa: F401
-    MODE_BACKUP,
-    MODE_FAIL_SAFE,
-    MODE_NAMES,
-    MODE_PRIMARY,
-    MODE_QP,
-    MODE_RELAXED,
-    SOURCE_EXTERNAL,
-    SOURCE_JAX,
-    SOURCE_MODEL_FALLBACK,
-    SOURCE_NAMES,
-    SOURCE_NONE,
+from rta_service.filters.records import (
     FilterInfo,
     FilterResult,
     FilterState,
@@ -65,8 +47,6 @@ from rta_service.filters.records import (  # noqa: F401
     PackedLayout,
     initial_state,
 )
-
-_any_nonfinite = any_nonfinite  # rta_service.service.protocol imports this name
 
 
 def constraint_values_at(constraints, x, p):

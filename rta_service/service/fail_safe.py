@@ -52,7 +52,7 @@ class FailSafeCommands:
         system = getattr(rta, "system", None)
         if fallback is not None and system is not None and x is not None and self.kind != "zero":
             try:
-                from rta_service.filters.base import MODE_BACKUP
+                from rta_service.filters.records import MODE_BACKUP
 
                 xa = np.asarray(x, dtype=np.float64).reshape(self.state_dim)
                 if np.all(np.isfinite(xa)):

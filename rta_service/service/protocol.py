@@ -17,7 +17,8 @@ from typing import Any, Mapping
 import numpy as np
 import orjson
 
-from rta_service.filters.base import FilterResult, _any_nonfinite
+from rta_service.filters.object_form import any_nonfinite as _any_nonfinite
+from rta_service.filters.records import FilterResult
 
 try:  # optional compact binary encoding
     import msgpack as _msgpack

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import rta_service as rta  # noqa: F401  (float64)
-from rta_service.filters.base import is_intervening
+from rta_service.filters.fail_safe import is_intervening
 
 
 @dataclass
