@@ -35,7 +35,7 @@ FMU_TAG = "cwh-fmu"  # the registry tag of scenarios whose plant the bundled CWH
 class CosimOptions:
     """What ``cosim`` (and ``demo``) run, apart from argparse."""
 
-    scenario: str = "docking-3d"
+    scenario: str = DEFAULT_SCENARIO
     out: Path = Path("rta-cosim-out")
     filter_kind: str = DEFAULT_FILTER_KIND
     fmu: Path | None = None  # default: the bundled CWH FMU, built if needed
@@ -220,7 +220,7 @@ def add_commands(subparsers) -> None:
         "cosim", help="co-simulation: FMU plant, decisions over the RTA service",
         description="The plant FMU is the truth model; primary and plant run here; every filter decision goes "
                     "through the Zenoh RTA service (started as a subprocess unless one answers at --connect).")
-    flags.add_scenario(p, tag=FMU_TAG, default="docking-3d", help_extra=" whose plant is the bundled CWH FMU")
+    flags.add_scenario(p, tag=FMU_TAG, default=DEFAULT_SCENARIO, help_extra=" whose plant is the bundled CWH FMU")
     add_run_flags(p, "rta-cosim-out", "number of steps (default: the scenario's)")
     flags.add_filter_kind(p, help_extra="; the started service's --filter-kind")
     p.add_argument("--local", action="store_true",

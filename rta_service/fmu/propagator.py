@@ -1,5 +1,8 @@
 """An FMI 2.0 or 3.0 co-simulation FMU as a propagator (``is_jax = False``) and as a plant.
 
+Why one file over 500 lines: about 90 of them are this docstring, the user's reference for
+the modes, engines and failures of the two classes it documents, which share their session logic.
+
 ``FMUPropagator`` wraps any FMI 2.0 or FMI 3.0 co-simulation FMU through
 fmpy, configured by variable NAMES: which variables are the state, which are
 the inputs, which parameters to set. It implements the
