@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import rta_service._x64  # noqa: F401
+from rta_service.passed_checks import PassedChecks, value_key
 
 ScalarFn = Callable[[jax.Array, Any], jax.Array]
 
@@ -189,11 +190,23 @@ class Constraint:
         ``L_g ψr-1 = 0`` at some states only (e.g. ``h = 2(10 − p) − v|v|`` at
         ``v = 0``) is fine. Probe states where the derivatives are not finite
         are skipped; if none is left, the error asks for ``probe_states``.
+
+        A pass is remembered while this constraint and ``system`` live, for the
+        same ``p``, probe states and relative degree (:data:`RELATIVE_DEGREE_PASSES`),
+        so rebuilding a filter from them skips the probes; a refusal is not.
         """
-        r = self.relative_degree
-        if self.row is not None and r == 1:
+        if self.row is not None and self.relative_degree == 1:
             return  # the row is given and there is no chain to check
-        X = jnp.asarray(np.stack([np.asarray(x, dtype=np.float64).reshape(-1) for x in probes]))
+        X = np.stack([np.asarray(x, dtype=np.float64).reshape(-1) for x in probes])
+        key = (int(self.relative_degree), value_key(p), value_key(X))
+        if any(k is None for k in key):  # a value the key cannot capture: check every time
+            key = None
+        RELATIVE_DEGREE_PASSES.run(self, system, key, lambda: self._probe_relative_degree(system, p, X))
+
+    def _probe_relative_degree(self, system, p, X: np.ndarray) -> None:
+        """:meth:`check_relative_degree` itself, at the probe states ``X`` (rows)."""
+        r = self.relative_degree
+        X = jnp.asarray(X)
         G = _at_probes(lambda x: system.g(x, p), X)
         with np.errstate(invalid="ignore", over="ignore"):
             scale = 1.0 + np.max(np.abs(G.reshape(len(X), -1)), axis=1)
@@ -247,6 +260,9 @@ class Constraint:
 
 # Orders beyond the declared relative degree searched for the control (see check_relative_degree).
 _MAX_EXTRA_ORDERS = 3
+
+# The relative-degree checks that passed, per (constraint, system): builds of the same pair skip them.
+RELATIVE_DEGREE_PASSES = PassedChecks()
 
 
 def _at_probes(fn, X):

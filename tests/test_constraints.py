@@ -107,3 +107,143 @@ def test_custom_row_replaces_the_autodiff_row_but_values_are_still_reported(di):
     res = asif.filter(np.array([9.0, 0.5]), np.array([1.0]), 0.1)
     assert res.u[0] == pytest.approx(-(0.5 - 0.5 * 0.5))
     assert res.values["shared"] == pytest.approx(0.5)
+
+
+# ---- the relative-degree check is remembered per (constraint, system) ------------------------
+@pytest.fixture
+def probe_calls(monkeypatch):
+    """How many batched probe evaluations the relative-degree check has run."""
+    from rta_service import constraints
+
+    calls = []
+    real = constraints._at_probes
+    monkeypatch.setattr(constraints, "_at_probes", lambda fn, X: calls.append(1) or real(fn, X))
+    return calls
+
+
+def _wall2():
+    return rta.Constraint("wall", lambda x, p: WALL - x[0], alpha=1.0, relative_degree=2)
+
+
+def test_a_passed_relative_degree_check_is_remembered_and_gives_the_same_filter(di, probe_calls):
+    import time
+
+    from conftest import double_integrator
+
+    c = _wall2()
+    t0 = time.perf_counter()
+    first = rta.ExplicitASIF(di, [c])
+    t_first = time.perf_counter() - t0
+    assert probe_calls, "the first build probes"
+    n = len(probe_calls)
+    t0 = time.perf_counter()
+    second = rta.ExplicitASIF(di, [c])
+    t_second = time.perf_counter() - t0
+    assert len(probe_calls) == n, "the same constraint on the same system: no probes"
+    assert t_second < 0.5 * t_first
+    x, u = np.array([9.0, 0.8]), np.array([1.0])
+    a, b = first.filter(x, u, 0.1), second.filter(x, u, 0.1)
+    np.testing.assert_array_equal(a.u, b.u)
+    assert (a.status, a.mode) == (b.status, b.mode)
+
+    # anything else the check depends on probes again
+    rta.ExplicitASIF(double_integrator(), [c])  # another system
+    assert len(probe_calls) > n
+    n = len(probe_calls)
+    rta.ExplicitASIF(di, [_wall2()])  # another constraint
+    assert len(probe_calls) > n
+    n = len(probe_calls)
+    rta.ExplicitASIF(di, [c], params={"k": 1.0})  # other parameters
+    assert len(probe_calls) > n
+    n = len(probe_calls)
+    rta.ExplicitASIF(di, [c], params={"k": 2.0})
+    assert len(probe_calls) > n
+    n = len(probe_calls)
+    rta.ExplicitASIF(di, [c], probe_states=[np.array([1.0, 2.0])])  # other probe states
+    assert len(probe_calls) > n
+
+
+def test_a_refused_relative_degree_is_refused_every_time(di, probe_calls):
+    import dataclasses
+
+    c = _wall2()
+    rta.ExplicitASIF(di, [c])
+    # the same h declared with another relative degree (a new constraint object) is checked again
+    wrong = dataclasses.replace(c, relative_degree=1)
+    for _ in range(2):
+        with pytest.raises(ValueError, match=r"wall.*relative_degree=1.*use relative_degree=2"):
+            rta.ExplicitASIF(di, [wrong])
+    speed = rta.Constraint("speed", lambda x, p: 2.0 - x[1], relative_degree=2)
+    for _ in range(2):
+        n = len(probe_calls)
+        with pytest.raises(ValueError, match=r"speed.*Use relative_degree=1"):
+            rta.ExplicitASIF(di, [speed])
+        assert len(probe_calls) > n
+
+
+def test_a_freed_constraint_or_system_never_hits(probe_calls):
+    import gc
+
+    from conftest import double_integrator
+    from rta_service.constraints import RELATIVE_DEGREE_PASSES
+
+    good, di = _wall2(), double_integrator()
+    rta.ExplicitASIF(di, [good])
+    # A wrong declaration on new objects that sit at the freed objects' ids, the old entries still
+    # there (as if their clean-up had not run yet): same relative degree, parameters and probes,
+    # so an id-keyed cache would call it a pass. CPython reuses freed ids, but not on demand, so
+    # the entries are moved to the new ids by hand.
+    bad, di2 = rta.Constraint("wall", lambda x, p: WALL - x[1], relative_degree=2), double_integrator()
+    by_a = RELATIVE_DEGREE_PASSES._by_a._entries
+    ref_c, by_b = by_a[id(good)]  # the pass just remembered
+    by_a[id(bad)] = (ref_c, by_b)
+    by_b._entries[id(di2)] = by_b._entries[id(di)]
+    freed = id(good)
+    del good, di
+    gc.collect()
+    assert freed not in by_a, "the entry dies with its constraint"
+    n = len(probe_calls)
+    with pytest.raises(ValueError, match=r"wall.*Use relative_degree=1"):
+        rta.ExplicitASIF(di2, [bad])
+    assert len(probe_calls) > n
+    # while the objects live, a stale entry at their id (a live reference to another object) misses too
+    good = _wall2()
+    rta.ExplicitASIF(di2, [good])
+    by_a[id(bad)] = by_a[id(good)]
+    with pytest.raises(ValueError, match=r"wall.*Use relative_degree=1"):
+        rta.ExplicitASIF(di2, [bad])
+
+
+def test_passed_checks_key_on_identity_and_value():
+    from rta_service.passed_checks import PassedChecks, value_key
+
+    class Obj:
+        pass
+
+    memo, b = PassedChecks(), Obj()
+    a = Obj()
+    k = value_key({"w": np.array([1.0, 2.0])})
+    memo.remember(a, b, k)
+    assert memo.passed(a, b, k)
+    assert not memo.passed(Obj(), b, k) and not memo.passed(a, Obj(), k)
+    assert not memo.passed(a, b, value_key({"w": np.array([1.0, 2.5])}))
+    recycled = 0
+    for _ in range(20):  # remembered, freed (refcount: at once), and a new object at its id misses
+        old = id(a)
+        del a
+        a = Obj()
+        assert not memo.passed(a, b, k)
+        memo.remember(a, b, k)
+        recycled += id(a) == old
+    assert recycled, "CPython hands a freed id out again (else this loop checks nothing)"
+    # values: types, signs and shapes matter; what cannot be captured is None (checked every time)
+    assert value_key(0.0) != value_key(-0.0) and value_key(1) != value_key(1.0)
+    assert value_key(np.zeros(2)) != value_key(np.zeros((2, 1))) != value_key(np.zeros(2, np.float32))
+    assert value_key({"a": 1.0}) == value_key({"a": 1.0}) and value_key(None) == value_key(None)
+    assert value_key(Obj()) is None and value_key([object()]) is None
+    assert jax.jit(lambda x: value_key(x) is None and x)(1.0)
+    memo.remember(a, b, None)
+    assert not memo.passed(a, b, None)
+    not_weak = (1, 2)  # tuples cannot be weakly referenced: never remembered
+    memo.remember(not_weak, b, k)
+    assert not memo.passed(not_weak, b, k)
