@@ -12,7 +12,6 @@ import numpy as np
 import rta_service._x64  # noqa: F401
 from rta_service.stepping import Trajectory, rk4_step, rollout_with
 from rta_service.zoh import exponential_for_traced_dt, phi1_matrices, phi1_range, phi1_step, zoh_exponential, zoh_matrices
-from rta_service.zoh import traced_dt  # noqa: F401  (the filters' programs import it from here)
 
 DynamicsFn = Callable[[jax.Array, Any], jax.Array]
 

@@ -127,7 +127,6 @@ def test_the_stepping_modules_sit_below_the_models_and_propagators():
         assert not imported(mod.__file__)[1] & ours, f"{mod.__name__} imports inside a function"
     # the names others import keep their meaning
     assert rta_service.Trajectory is propagators.Trajectory is system.Trajectory is stepping.Trajectory
-    assert system.traced_dt is zoh.traced_dt
     assert system.rk4_step is propagators.rk4_step is stepping.rk4_step
 
 

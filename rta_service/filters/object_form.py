@@ -29,7 +29,7 @@ import rta_service._x64  # noqa: F401
 from rta_service import small
 from rta_service.filters.fail_safe import is_intervening
 from rta_service.filters.records import InvalidInputError, PackedLayout
-from rta_service.system import traced_dt
+from rta_service.zoh import traced_dt
 
 _F64 = np.dtype(np.float64)
 
