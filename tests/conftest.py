@@ -1,10 +1,24 @@
-"""Shared fixtures: small systems every filter test uses."""
+"""Shared fixtures: small systems every filter test uses; one XLA compilation cache per test session."""
 
+import atexit
+import shutil
+import tempfile
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import rta_service as rta
+
+# Many tests build the same filters (the same scenario, the same constraints), which lower to the
+# same XLA programs: a compilation cache lets the second build skip XLA's compile (a fifth of the
+# suite's time). It is fresh for every session and removed after it, so no run depends on another.
+_XLA_CACHE = tempfile.mkdtemp(prefix="rta-tests-xla-")
+atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 WALL = 10.0
 # Braking authority assumed by the control-invariant form: below u_max = 1 so that the

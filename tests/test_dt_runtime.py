@@ -25,15 +25,21 @@ BRAKE = rta.BackupController.stateless(lambda x, p: jnp.array([-1.0]), name="bra
 
 
 class CompileCounter:
-    """Counts XLA backend compilations while active."""
+    """Counts the programs compiled while active: XLA backend compilations, and the compilations the
+    session's compilation cache (tests/conftest.py) answered instead."""
 
     def __init__(self):
         self.count = 0
         self.active = False
         jax.monitoring.register_event_duration_secs_listener(self._on_event)
+        jax.monitoring.register_event_listener(self._on_cache_event)
 
     def _on_event(self, event, duration, **kw):
         if self.active and event == dispatch.BACKEND_COMPILE_EVENT:
+            self.count += 1
+
+    def _on_cache_event(self, event, **kw):
+        if self.active and event == "/jax/compilation_cache/cache_hits":
             self.count += 1
 
     def __enter__(self):
