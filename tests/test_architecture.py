@@ -2,6 +2,7 @@
 filter kinds and scenarios named in one registry."""
 
 import ast
+import importlib
 import pathlib
 
 import pytest
@@ -114,3 +115,8 @@ def test_kinds_and_scenarios_are_listed_only_in_the_registry(what):
             if len(names & set(strings)) >= 2:
                 offenders.append((name, sorted(names & set(strings))))
     assert offenders == [], f"{what} listed outside rta_service/registry.py"
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+def test_every_module_imports(name):
+    importlib.import_module(name)

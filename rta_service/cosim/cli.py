@@ -29,6 +29,7 @@ from rta_service.flags import DEFAULT_FILTER_KIND
 
 EXIT_OK, EXIT_VIOLATION, EXIT_ERROR, EXIT_INTERRUPTED = 0, 1, 2, 130
 FMU_TAG = "cwh-fmu"  # the registry tag of scenarios whose plant the bundled CWH FMU is
+DEFAULT_SCENARIO = "docking-3d"
 
 
 @dataclass
