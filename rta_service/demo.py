@@ -9,8 +9,6 @@ scenario, filter kind and mode fixed (:func:`rta_service.cosim.cli.main`).
 
 from __future__ import annotations
 
-import sys
-
 from rta_service import flags
 from rta_service.cosim.cli import EXIT_ERROR, add_run_flags, main, options_from_args
 
@@ -18,13 +16,9 @@ SCENARIO = "inspection"
 FILTER_KIND = "explicit_asif"
 
 
-def cmd_demo(args) -> int:
-    try:
-        opts = options_from_args(args, scenario=SCENARIO, filter_kind=FILTER_KIND, local=False, demo=True)
-    except flags.ConfigError as exc:
-        print(f"rta-service demo: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    return main(opts)
+def demo_options(args):
+    """``cosim``'s options with the demo's scenario, filter kind and mode (raises ConfigError)."""
+    return options_from_args(args, scenario=SCENARIO, filter_kind=FILTER_KIND, local=False, demo=True)
 
 
 def add_commands(subparsers) -> None:
@@ -34,4 +28,4 @@ def add_commands(subparsers) -> None:
                     "inspection with one FMU plant per deputy and one service request per deputy per step, "
                     "prints the summary and writes summary.json, trajectory.npz and figures.")
     add_run_flags(d, "rta-demo-out", "number of steps (default 2000)")
-    d.set_defaults(func=cmd_demo)
+    d.set_defaults(func=flags.command(demo_options, main, usage_status=EXIT_ERROR))

@@ -13,6 +13,8 @@ and calls its ``main(options)``; nothing below the parser reads ``argparse``.
 from __future__ import annotations
 
 import argparse
+import sys
+from typing import Any, Callable
 
 from rta_service import registry
 from rta_service.service.config import DEFAULT_LISTEN, ConfigError, check_endpoint, check_service_name
@@ -77,5 +79,21 @@ def service_name(flag: str, value: str | None, default: str = "rta") -> str:
     return default if value is None else check_service_name(flag, value)
 
 
+def command(options_from_args: Callable[[argparse.Namespace], Any], main: Callable[[Any], int],
+            usage_status: int = 2) -> Callable[[argparse.Namespace], int]:
+    """The argparse entry of ``main(options)``: flags that do not make valid options (a ``ValueError``,
+    e.g. a ``ConfigError`` naming the flag) are a usage error, printed as ``rta-service <command>: ...``."""
+
+    def run(args: argparse.Namespace) -> int:
+        try:
+            opts = options_from_args(args)
+        except ValueError as exc:
+            print(f"rta-service {args.command}: {exc}", file=sys.stderr)
+            return usage_status
+        return main(opts)
+
+    return run
+
+
 __all__ = ["DEFAULT_FILTER_KIND", "DEFAULT_LISTEN", "ConfigError", "add_filter_kind", "add_scenario",
-           "add_service_name", "add_zenoh", "endpoints", "service_name"]
+           "add_service_name", "add_zenoh", "command", "endpoints", "service_name"]

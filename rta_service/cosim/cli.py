@@ -194,15 +194,6 @@ def main(args: CosimOptions) -> int:
             signal.signal(signal.SIGTERM, old_term)
 
 
-def cmd_cosim(args) -> int:
-    try:
-        opts = options_from_args(args)
-    except flags.ConfigError as exc:
-        print(f"rta-service cosim: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    return main(opts)
-
-
 def add_run_flags(p, out_default: str, steps_help: str) -> None:
     """The flags ``cosim`` and ``demo`` share."""
     p.add_argument("--out", default=out_default, help=f"output folder (default {out_default})")
@@ -226,4 +217,4 @@ def add_commands(subparsers) -> None:
     flags.add_filter_kind(p, help_extra="; the started service's --filter-kind")
     p.add_argument("--local", action="store_true",
                    help="filters in this process instead of the service (implicit kinds roll out on the FMU)")
-    p.set_defaults(func=cmd_cosim)
+    p.set_defaults(func=flags.command(options_from_args, main, usage_status=EXIT_ERROR))

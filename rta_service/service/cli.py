@@ -66,15 +66,11 @@ def build_config(args) -> ServiceConfig:
     return cfg
 
 
-def cmd_serve(args) -> int:
+def configured(args) -> ServiceConfig:
+    """Logging set up, and the configuration ``serve``'s flags give (raises ConfigError)."""
     logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.WARNING), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        cfg = build_config(args)
-    except ConfigError as exc:
-        print(f"rta-service serve: {exc}", file=sys.stderr)
-        return 2
-    return main(cfg)
+    return build_config(args)
 
 
 def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
@@ -111,22 +107,20 @@ def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
     return 0
 
 
-def cmd_router(args) -> int:
+def router_endpoints(args) -> tuple[list[str], list[str]]:
+    """``router``'s ``(listen, connect)`` endpoints (raises ConfigError)."""
     from rta_service.service.router import DEFAULT_ROUTER_LISTEN
 
-    try:
-        listen = flags.endpoints("--listen", args.listen) or [DEFAULT_ROUTER_LISTEN]
-        connect = flags.endpoints("--connect", args.connect) or []
-    except ConfigError as exc:
-        print(f"rta-service router: {exc}", file=sys.stderr)
-        return 2
-    return router_main(listen, connect)
+    return (flags.endpoints("--listen", args.listen) or [DEFAULT_ROUTER_LISTEN],
+            flags.endpoints("--connect", args.connect) or [])
 
 
-def router_main(listen: list[str], connect: list[str], stop: threading.Event | None = None) -> int:
-    """Route on ``listen`` (and to ``connect``) until ``stop`` is set (default: until SIGINT/SIGTERM)."""
+def router_main(endpoints: tuple[list[str], list[str]], stop: threading.Event | None = None) -> int:
+    """Route on ``listen`` (and to ``connect``), ``endpoints = (listen, connect)``, until ``stop`` is set
+    (default: until SIGINT/SIGTERM)."""
     from rta_service.service.router import run_router
 
+    listen, connect = endpoints
     if stop is None:
         stop = threading.Event()
         _install_signals(stop)
@@ -154,9 +148,9 @@ def add_commands(subparsers) -> None:
                     connect_help="Zenoh peer/router endpoint to connect to", mode=True, no_listen=True)
     p.add_argument("--no-warmup", dest="no_warmup", action="store_true", help="skip compiling the filters at start-up")
     p.add_argument("--log-level", dest="log_level", default="warning")
-    p.set_defaults(func=cmd_serve)
+    p.set_defaults(func=flags.command(configured, main))
 
     r = subparsers.add_parser("router", help="run a Zenoh router in this Python process")
     flags.add_zenoh(r, listen_help="listen endpoint (default tcp/127.0.0.1:7446)",
                     connect_help="other routers to connect to")
-    r.set_defaults(func=cmd_router)
+    r.set_defaults(func=flags.command(router_endpoints, router_main))

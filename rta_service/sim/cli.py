@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -69,31 +68,17 @@ def _common(p):
                    help="inspection: extra constant tightening of the explicit h (default 0: the reference h; sampled-data safety comes from the rows, see docs/zoo.md)")
 
 
-def _command(main):
-    """The argparse entry of ``main(options)``: a scenario option the scenario does not take is a usage error (2)."""
-
-    def run(args) -> int:
-        try:
-            opts = options_from_args(args)
-        except ValueError as exc:
-            print(f"rta-service {args.command}: {exc}", file=sys.stderr)
-            return 2
-        return main(opts)
-
-    return run
-
-
 def add_commands(sub) -> None:
     p = sub.add_parser("simulate", help="closed-loop simulation of a zoo scenario: summary, trajectory, figures")
     _common(p)
     p.add_argument("--mode", choices=("scan", "loop", "loop-team"), default="scan",
                    help="jitted lax.scan, a Python loop over per-agent rta.filter calls, or over one TeamFilter call per step")
-    p.set_defaults(func=_command(main_simulate))
+    p.set_defaults(func=flags.command(options_from_args, main_simulate))
     p = sub.add_parser("verify", help="random safe initial conditions, all episodes vmapped: violations and margins")
     _common(p)
     p.add_argument("--samples", type=int, default=1000)
     p.add_argument("--batch", type=int, default=100, help="episodes per vmapped batch")
-    p.set_defaults(func=_command(main_verify))
+    p.set_defaults(func=flags.command(options_from_args, main_verify))
 
 
 def main_simulate(args: RunOptions) -> int:
