@@ -42,7 +42,7 @@ def test_roundtrip(enc):
         (b'{"v":1,"seq":1,"t":0,"x":[0,NaN,1],"u_des":[0],"dt":0.1}', P.E_NONFINITE),
         (b'{"v":1,"seq":1,"t":0,"x":[0,1,1],"u_des":[Infinity],"dt":0.1}', P.E_NONFINITE),
         (b'{"v":1,"seq":1,"t":NaN,"x":[0,1,1],"u_des":[0],"dt":0.1}', P.E_NONFINITE),
-        (b'{"v":1,"seq":1,"t":0,"x":[0,1,1' + b"0" * 400 + b'],"u_des":[0],"dt":0.1}', P.E_NONFINITE),  # beyond float64
+        (b'{"v":1,"seq":1,"t":0,"x":[0,1,1' + b"0" * 400 + b'],"u_des":[0],"dt":0.1}', P.E_TYPE),  # an integer literal beyond float64
         (P.dumps(req(dt=0.0)), P.E_DT),
         (P.dumps(req(dt=-1.0)), P.E_DT),
     ],

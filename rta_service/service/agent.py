@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,6 +28,7 @@ class AgentRuntime:
     lock: threading.Lock = field(default_factory=threading.Lock)
     last_seq: int | None = None
     last_t: float | None = None
+    last_accepted_at: float | None = None  # monotonic s when the last request was accepted
     last_payload: bytes | None = None
     last_reply: dict | None = None
     requests: int = 0
@@ -40,31 +42,34 @@ class AgentRuntime:
     error_codes: collections.Counter = field(default_factory=collections.Counter)
 
     # ---------------------------------------------------------------- seq / t rules
-    def replay_or_check(self, seq: int, t: float, payload: bytes | None) -> dict | None:
-        """The sequence and time rules of a request (docs/protocol.md, "Sequencing").
+    def replay_or_check(self, seq: int, t: float, payload: bytes | None, now: float | None = None) -> dict | None:
+        """The sequence and time rules of a request (docs/protocol.md, "Filter request / reply").
 
         Returns the last reply when this is an identical retry of the last accepted request
         (same seq, same payload: it is answered again, not filtered twice), None when the
         request may be filtered; raises ``seq_regression`` (seq not after the last accepted
-        one) or ``time_regression`` (t older than the last accepted one).
+        one), ``time_regression`` (t older than the last accepted one) or ``out_of_range``
+        (t too far ahead, :func:`check_time`). A refused request changes nothing here.
         """
         if self.last_seq is not None:
             if seq == self.last_seq and payload is not None and payload == self.last_payload and self.last_reply is not None:
                 return self.last_reply
             if seq <= self.last_seq:
                 raise P.ProtocolError(P.E_SEQ, f"seq {seq} is not after the last accepted seq {self.last_seq}")
-        if self.last_t is not None and t < self.last_t:
-            raise P.ProtocolError(P.E_TIME, f"t {t} is older than the last accepted t {self.last_t}")
+        if self.last_t is not None:
+            now = time.monotonic() if now is None else now
+            check_time(t, self.last_t, now - self.last_accepted_at, "accepted t")
         return None
 
-    def accept(self, seq: int, t: float, payload: bytes | None) -> None:
+    def accept(self, seq: int, t: float, payload: bytes | None, now: float | None = None) -> None:
         """Record an accepted request: the next one must come after it."""
         self.last_seq, self.last_t, self.last_payload = seq, t, payload
+        self.last_accepted_at = time.monotonic() if now is None else now
 
     def reset(self):
         """The filter's own state and the seq/t bookkeeping (the counters stay)."""
         self.rta.reset()
-        self.last_seq = self.last_t = self.last_payload = self.last_reply = None
+        self.last_seq = self.last_t = self.last_payload = self.last_reply = self.last_accepted_at = None
 
     def clear_counters(self):
         self.requests = self.interventions = self.fallbacks = self.errors = 0
@@ -93,3 +98,18 @@ class AgentRuntime:
             "safe_published": self.safe_published,
             "latency_us": latency,
         }
+
+
+def check_time(t: float, last_t: float, elapsed: float, what: str) -> None:
+    """The time rule shared by requests, desired commands and state parts: ``t`` is not older than
+    ``last_t`` (``time_regression``) and not more than ``T_STEP_MAX`` plus ``elapsed`` (service
+    seconds since ``last_t`` was accepted) ahead of it (``out_of_range``). The second half bounds
+    what one accepted message can do to the ones after it: a sender whose clock runs at the
+    service's pace is never refused for a pause, and a stray far-future ``t`` is refused
+    instead of becoming the floor every later message regresses against."""
+    if t < last_t:
+        raise P.ProtocolError(P.E_TIME, f"t {t} is older than the last {what} {last_t}")
+    limit = last_t + P.T_STEP_MAX + max(elapsed, 0.0)
+    if t > limit:
+        raise P.ProtocolError(P.E_RANGE, f"t {t} is more than {P.T_STEP_MAX:g} s plus the {max(elapsed, 0.0):.3f} s "
+                                         f"elapsed ahead of the last {what} {last_t}")

@@ -13,6 +13,11 @@ Filter kinds: ``"explicit_asif"`` is the core library's ExplicitASIF;
 per-agent filter state survive between requests, and raises when
 ``u_des[0] == FAULT_TRIGGER`` (the service's internal_error path). Load it
 with ``--scenario rta_service.service.demo:make_scenario``.
+
+The scenario names its state and control entries and their units (``state_names``,
+``state_units``, ``control_names``, ``control_units``), which the status reply's ``layout``
+passes on; the demo filter states its bounds (``system``), constraint and row names like the
+library's filters do.
 """
 
 from __future__ import annotations
@@ -28,6 +33,14 @@ except ImportError:  # the core library may not be importable yet
         pass
 
 FAULT_TRIGGER = 1234.5
+
+@dataclass(frozen=True)
+class DemoBounds:
+    """The part of a library ``System`` the service reads: the control bounds."""
+
+    control_lower: np.ndarray
+    control_upper: np.ndarray
+
 
 @dataclass
 class DemoResult:
@@ -47,6 +60,9 @@ class DemoFilter:
         self.u_max = u_max
         self.alpha = alpha
         self.latched = False
+        self.system = DemoBounds(np.full(2, -u_max), np.full(2, u_max))
+        self.constraint_names = ("wall",)
+        self.row_labels = ("wall", "latched")  # what ``active`` may name
 
     def reset(self):
         self.latched = False
@@ -87,12 +103,18 @@ class DemoScenario:
     control_dim: int = 2
     agent_slices: dict = field(init=False)
     shared_slice: slice = field(init=False)
+    state_names: list = field(init=False)
+    state_units: list = field(init=False)
+    control_names: tuple = ("ux", "uy")
+    control_units: tuple = ("m/s", "m/s")
 
     def __post_init__(self):
         self.agents = [f"agent{i + 1}" for i in range(self.n_agents)]
         self.state_dim = 2 * self.n_agents + 1
         self.agent_slices = {a: slice(2 * i, 2 * i + 2) for i, a in enumerate(self.agents)}
         self.shared_slice = slice(2 * self.n_agents, 2 * self.n_agents + 1)
+        self.state_names = [f"{a}.{c}" for a in self.agents for c in ("px", "py")] + ["p_max"]
+        self.state_units = ["m"] * self.state_dim
 
     def make_filter(self, agent: str, kind: str = "explicit_asif", **opts):
         i = self.agents.index(agent)

@@ -44,9 +44,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from rta_service.service import protocol as P
-from rta_service.service.agent import AgentRuntime
+from rta_service.service.agent import AgentRuntime, check_time
 from rta_service.service.config import ServiceConfig, check_against_scenario
 from rta_service.service.fail_safe import FailSafeCommands
+from rta_service.service.layout import state_layout
 from rta_service.service.scenario import Scenario, shared_slice, slice_len
 from rta_service.service.streams import StateAssembler, Watchdog
 
@@ -96,6 +97,11 @@ class NullOutlet:
 class ServiceHost:
     """One filter per agent of a scenario, served to whatever transport calls it."""
 
+    # A reset query must carry {"v": 1}. False (protocol v1): an empty payload is read as
+    # {"v": 1} too, because this release's Python client (client.py) sends none; any other
+    # payload is refused and resets nothing.
+    reset_requires_payload = False
+
     def __init__(self, scenario: Scenario, cfg: ServiceConfig):
         self.scenario = scenario
         self.cfg = cfg
@@ -117,6 +123,7 @@ class ServiceHost:
         self._last_desired_seq: dict[str, int] = {}
         self.outlet: Outlet = NullOutlet()
         self._started: float | None = None
+        self.layout = state_layout(scenario, self.agents, cfg.fail_safe)  # static: built once
 
     def attach(self, outlet: Outlet) -> None:
         """Send the unasked messages (safe, watchdog, stream errors) through ``outlet``."""
@@ -135,7 +142,8 @@ class ServiceHost:
     def _run_filter(self, rt: AgentRuntime, seq: int, t: float, x, u_des, dt, payload: bytes | None, t0: float) -> dict:
         """Checks seq/t, runs the filter, updates counters. Caller holds rt.lock.
         Raises ProtocolError for rejected requests."""
-        replay = rt.replay_or_check(seq, t, payload)
+        now = time.monotonic()
+        replay = rt.replay_or_check(seq, t, payload, now)
         if replay is not None:
             return replay
         try:
@@ -152,7 +160,7 @@ class ServiceHost:
             log.exception("filter for %s raised; replying with the fail-safe", rt.name)
             rt.count_error(P.E_INTERNAL)
             reply = P.fail_safe_reply(seq, self.internal_error_u(rt, x), P.FALLBACK_INTERNAL)
-        rt.accept(seq, t, payload)
+        rt.accept(seq, t, payload, now)
         rt.requests += 1
         if reply["intervening"]:
             rt.interventions += 1
@@ -180,7 +188,7 @@ class ServiceHost:
             req = P.decode_filter_request(payload, enc, self.state_dim, self.control_dim)
             with rt.lock:
                 reply = self._run_filter(rt, req.seq, req.t, req.x, req.u_des, req.dt, payload, t0)
-            return True, P.encode_reply(reply, enc), enc
+            return True, P.encode_reply(reply, enc, strict_json=req.strict_json), enc
         except P.ProtocolError as exc:
             self._count_error(rt, exc.code)
             return False, P.error_payload(exc.code, exc.message, enc), enc
@@ -206,8 +214,8 @@ class ServiceHost:
             own = slice_len(self.scenario.agent_slices[agent], self.state_dim)
             upd = P.parse_state_update(P.loads(payload, enc), own, self.state_dim, self.assembler.shared_dim)
             last = self.assembler.last_t(agent)
-            if last is not None and upd.t < last:
-                raise P.ProtocolError(P.E_TIME, f"state t {upd.t} is older than the last one {last}")
+            if last is not None:
+                check_time(upd.t, last, self.assembler.age(agent), "state t")
             self.assembler.update(agent, upd.t, upd.x, upd.shared)
             if rt is not None:
                 self.watchdog.arm(agent)
@@ -255,7 +263,7 @@ class ServiceHost:
                     rt.interventions += 1
                 else:
                     reply = self._run_filter(rt, cmd.seq, cmd.t, x, cmd.u_des, cmd.dt, None, t0)
-            self._publish_safe(agent, reply, enc)
+            self._publish_safe(agent, reply, enc, cmd.strict_json)
             return reply
         except P.ProtocolError as exc:
             self._count_error(rt, exc.code)
@@ -277,9 +285,9 @@ class ServiceHost:
             rt.fallbacks += 1
         self._publish_safe(agent, reply, P.JSON)
 
-    def _publish_safe(self, agent: str, reply: dict, enc: str):
+    def _publish_safe(self, agent: str, reply: dict, enc: str, strict_json: bool = False):
         try:
-            if self.outlet.publish_safe(agent, P.encode_reply(reply, enc), enc):
+            if self.outlet.publish_safe(agent, P.encode_reply(reply, enc, strict_json=strict_json), enc):
                 self.agents[agent].safe_published += 1
         except Exception:  # noqa: BLE001
             log.exception("publishing safe command for %s failed", agent)
@@ -305,6 +313,8 @@ class ServiceHost:
             "encodings": list(P.ENCODINGS),
             "deadlines": {a: r.deadline for a, r in self.agents.items()},
             "part_deadlines": dict(self.part_deadlines),
+            "limits": {"seq_max": P.SEQ_MAX, "t_abs_max": P.T_ABS_MAX, "t_step_max": P.T_STEP_MAX},
+            "layout": self.layout,
             "instance": {"pid": os.getpid(), "zid": self.outlet.instance_id()},
             "uptime_s": 0.0 if self._started is None else time.monotonic() - self._started,
             "counters": {a: r.counters() for a, r in self.agents.items()},
@@ -313,15 +323,17 @@ class ServiceHost:
         }
 
     def handle_status(self) -> tuple[bool, bytes]:
-        """The status reply (JSON): (ok, body). Never raises."""
+        """The status reply (strict JSON: a non-finite number, e.g. an unbounded control bound,
+        is null): (ok, body). Never raises."""
         try:
-            return True, P.dumps(self.status())
+            return True, P.dumps_strict(self.status())
         except Exception as exc:  # noqa: BLE001
             return False, P.error_payload(P.E_INTERNAL, str(exc))
 
     def reset(self, agents: list[str] | None = None) -> list[str]:
-        """Reset the filter state and seq/t bookkeeping of ``agents`` (None or empty: all),
-        and disarm their watchdog; raises ``unknown_agent`` (resetting nothing)."""
+        """Reset the filter state and the seq/t bookkeeping of ``agents`` (None or empty: all),
+        requests and streams alike (the agents' state-part time stamps: their next state may
+        start a new clock), and disarm their watchdog; raises ``unknown_agent`` (resetting nothing)."""
         names = self.agent_names if not agents else agents
         for a in names:
             if a not in self.agents:
@@ -330,12 +342,24 @@ class ServiceHost:
             rt = self.agents[a]
             with rt.lock:
                 rt.reset()
+                self._last_desired_seq.pop(a, None)
             self.watchdog.disarm(a)
+        # every part's time stamps when all are reset (also parts of agents served elsewhere)
+        self.assembler.forget_times(None if not agents else names)
         return list(names)
 
-    def handle_reset(self, agents: list[str] | None) -> tuple[bool, bytes]:
-        """The reset reply (JSON): (ok, body). Never raises."""
+    def check_reset_payload(self, payload: bytes | None, encoding: Any = None) -> None:
+        """A reset acts only on ``{"v": 1}`` (see :attr:`reset_requires_payload` for an empty
+        payload); raises the payload's error code otherwise."""
+        if not payload and not self.reset_requires_payload:
+            return
+        P.check_version(P.loads(payload or b"", P.normalize_encoding(encoding)))
+
+    def handle_reset(self, agents: list[str] | None, payload: bytes | None = None, encoding: Any = None) -> tuple[bool, bytes]:
+        """The reset reply (JSON) to a query on an exact reset key: (ok, body). Never raises.
+        The transport calls it only for a query without wildcards (``keyexpr.is_wildcard``)."""
         try:
+            self.check_reset_payload(payload, encoding)
             done = self.reset(agents)
             return True, P.dumps({"v": P.PROTOCOL_VERSION, "reset": done})
         except P.ProtocolError as exc:
@@ -364,7 +388,7 @@ class ServiceHost:
                     with rt.lock:
                         rt.reset()
             rt.clear_counters()
-        P.dumps(self.status())
+        P.dumps_strict(self.status())
 
     def start(self):
         """Start the watchdog and the uptime clock (the transport calls this once its

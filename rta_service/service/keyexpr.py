@@ -75,18 +75,26 @@ class ServiceKeys:
         return f"{self.prefix}/alive"
 
 
-def agent_of(key: Any) -> str:
-    """The agent chunk of a per-agent key (a ``str`` or a ``zenoh.KeyExpr``).
+def is_wildcard(key: Any) -> bool:
+    """Whether a key expression has a wildcard chunk (``*``, ``**`` or ``$*``, all spelled with ``*``).
 
-    The chunk is returned as written, so a query on a wildcard key (``rta/svc/*/filter``)
-    yields ``"*"``, which no agent is named: the service answers ``unknown_agent``.
-    A key with fewer chunks raises IndexError (it cannot match a per-agent declaration).
+    A query on such a key (``get("rta/**")``, what a discovery tool sends) reaches the service's
+    queryables too: the service answers it only with its status and never lets it change state
+    (no filter step, no reset) nor reach a per-agent handler (docs/protocol.md, "Keys")."""
+    return "*" in str(key)
+
+
+def agent_of(key: Any) -> str:
+    """The agent chunk of a concrete per-agent key (a ``str`` or a ``zenoh.KeyExpr``).
+
+    The transport calls it only for keys without wildcards (:func:`is_wildcard`). A key with
+    fewer chunks raises IndexError (it cannot match a per-agent declaration).
     """
     return str(key).split("/")[_AGENT_CHUNK]
 
 
 def reset_agents(key: Any) -> list[str] | None:
-    """The agents a reset query on ``key`` names: ``[agent]`` for ``rta/<svc>/<agent>/reset``,
-    None (every agent) for ``rta/<svc>/reset``."""
+    """The agents a reset query on a concrete ``key`` names: ``[agent]`` for
+    ``rta/<svc>/<agent>/reset``, None (every agent) for ``rta/<svc>/reset``."""
     chunks = str(key).split("/")
     return [chunks[_AGENT_CHUNK]] if len(chunks) == 4 else None

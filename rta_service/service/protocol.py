@@ -31,6 +31,22 @@ JSON = "application/json"
 MSGPACK = "application/msgpack"
 ENCODINGS = (JSON, MSGPACK) if _msgpack is not None else (JSON,)
 
+# The request encodings, exactly as docs/protocol.md's "Encodings" table lists them: the Zenoh
+# encoding string (None: the sender set none) -> the codec. Matched exactly (Zenoh's encodings are
+# case-sensitive ids); anything else, a schema suffix (";charset=...") included, is refused.
+ENCODING_TABLE = {
+    None: JSON,
+    JSON: JSON,
+    "zenoh/bytes": JSON,  # Zenoh's default when a sender gives a payload and no encoding
+    "text/plain": JSON,
+    MSGPACK: MSGPACK,
+}
+
+# The documented ranges of the sequencing fields (docs/protocol.md, "Filter request / reply").
+SEQ_MAX = 2**53 - 1  # seq in [0, SEQ_MAX]: every language's float64 carries it exactly
+T_ABS_MAX = 1e10  # s; |t| <= T_ABS_MAX (Unix time in seconds to the year 2286, or any simulation clock)
+T_STEP_MAX = 3600.0  # s; t may run ahead of the last accepted t by this plus the service's elapsed time
+
 # ---------------------------------------------------------------------------
 # Error codes (stable strings; documented in docs/protocol.md)
 # ---------------------------------------------------------------------------
@@ -46,6 +62,7 @@ E_DT = "bad_dt"  # dt <= 0
 E_UNKNOWN_AGENT = "unknown_agent"  # the key names an agent this service does not serve
 E_SEQ = "seq_regression"  # seq is lower than (or equal to, with a different payload) the last one
 E_TIME = "time_regression"  # t is older than the last accepted request's t
+E_RANGE = "out_of_range"  # seq outside [0, SEQ_MAX], |t| > T_ABS_MAX, or t too far ahead of the last accepted t
 E_INVALID_INPUT = "invalid_input"  # the filter rejected the input (InvalidInputError)
 E_INTERNAL = "internal_error"  # an unexpected failure inside the service (never a crash)
 
@@ -62,6 +79,7 @@ ERROR_CODES = (
     E_UNKNOWN_AGENT,
     E_SEQ,
     E_TIME,
+    E_RANGE,
     E_INVALID_INPUT,
     E_INTERNAL,
 )
@@ -74,6 +92,7 @@ FALLBACK_NO_STATE = "no_state"
 FALLBACK_STALE = "stale_state"  # streaming: a state part other than the agent's own is past its deadline
 
 REPLY_FIELDS = ("v", "seq", "u", "intervening", "active", "values", "status", "fallback", "latency_us")
+NONFINITE_FIELD = "nonfinite"  # strict-JSON replies: the fields whose non-finite value was written as null
 
 
 class ProtocolError(ValueError):
@@ -89,23 +108,19 @@ class ProtocolError(ValueError):
 # Codecs
 # ---------------------------------------------------------------------------
 def normalize_encoding(encoding: Any) -> str:
-    """Map a Zenoh encoding (or its string, or None) to JSON / MSGPACK.
+    """Map a Zenoh encoding (or its string, or None) to JSON / MSGPACK (:data:`ENCODING_TABLE`).
 
-    No encoding, ``zenoh/bytes``, ``text/plain`` and ``application/json``
-    all mean JSON (the default); ``application/msgpack`` (and
-    ``application/x-msgpack``) mean msgpack. Anything else raises
+    Anything not in the table, e.g. ``text/json``, ``APPLICATION/JSON``,
+    ``application/json;charset=utf-16`` or ``application/x-msgpack``, raises
     ``unsupported_encoding``.
     """
-    if encoding is None:
-        return JSON
-    s = str(encoding).split(";", 1)[0].strip().lower()
-    if s in ("", "application/json", "zenoh/bytes", "text/plain", "text/json", "zenoh/string"):
-        return JSON
-    if s in ("application/msgpack", "application/x-msgpack"):
-        if _msgpack is None:
-            raise ProtocolError(E_ENCODING, "msgpack is not installed on the service")
-        return MSGPACK
-    raise ProtocolError(E_ENCODING, f"unsupported encoding {s!r}; use application/json or application/msgpack")
+    key = None if encoding is None else str(encoding)
+    codec = ENCODING_TABLE.get(key)
+    if codec is None:
+        raise ProtocolError(E_ENCODING, f"unsupported encoding {key!r}; use application/json or application/msgpack")
+    if codec == MSGPACK and _msgpack is None:
+        raise ProtocolError(E_ENCODING, "msgpack is not installed on the service")
+    return codec
 
 
 def dumps(obj: Mapping[str, Any], encoding: str = JSON, *, finite: bool = False) -> bytes:
@@ -128,7 +143,10 @@ def _finite_sum(values) -> bool:
 
 
 def loads(payload: bytes, encoding: str = JSON) -> Any:
-    """Deserialize a message; raises ``decode_error``."""
+    """Deserialize a message; raises ``decode_error``.
+
+    JSON is UTF-8 without a byte-order mark (UTF-16/32 and BOM-prefixed bodies are refused);
+    the ``NaN``/``Infinity`` literals are read (and rejected later, as ``nonfinite``)."""
     if not payload:
         raise ProtocolError(E_DECODE, "empty payload")
     try:
@@ -137,9 +155,12 @@ def loads(payload: bytes, encoding: str = JSON) -> Any:
         try:
             return orjson.loads(payload)
         except orjson.JSONDecodeError:  # strict JSON only: NaN/Infinity literals are rejected later, with their own code
-            return json.loads(payload)
+            text = payload.decode("utf-8")  # strict: json.loads would guess UTF-16/32 from the bytes
+            if text.startswith("\ufeff"):
+                raise ValueError("a byte-order mark is not allowed (UTF-8 JSON without BOM)") from None
+            return json.loads(text)
     except Exception as exc:  # noqa: BLE001 - any decoder failure is a decode error
-        name = "msgpack" if encoding == MSGPACK else "JSON"
+        name = "msgpack" if encoding == MSGPACK else "UTF-8 JSON"
         raise ProtocolError(E_DECODE, f"payload is not valid {name}: {exc}") from None
 
 
@@ -181,21 +202,53 @@ def check_version(obj: Any) -> None:
         raise ProtocolError(E_VERSION, f"unsupported protocol version {v!r}; this service speaks v={PROTOCOL_VERSION}")
 
 
+_INT64_MIN, _UINT64_MAX = -(2**63), 2**64 - 1  # what msgpack (and orjson) carry as an integer
+
+
 def get_int(obj: Mapping[str, Any], name: str) -> int:
     v = _require(obj, name)
     if type(v) is not int:
         raise ProtocolError(E_TYPE, f"field {name!r} must be an integer, got {type(v).__name__}")
+    if not _INT64_MIN <= v <= _UINT64_MAX:  # only the JSON fallback parser builds such an int
+        raise ProtocolError(E_TYPE, f"field {name!r} is an integer literal beyond 64 bits")
     return v
+
+
+def get_seq(obj: Mapping[str, Any]) -> int:
+    """``seq``: an integer in ``[0, SEQ_MAX]`` (``out_of_range`` otherwise)."""
+    seq = get_int(obj, "seq")
+    if not 0 <= seq <= SEQ_MAX:
+        raise ProtocolError(E_RANGE, f"seq {seq} is outside [0, 2**53 - 1]")
+    return seq
 
 
 def get_float(obj: Mapping[str, Any], name: str) -> float:
     v = _require(obj, name)
     if not _is_number(v):
         raise ProtocolError(E_TYPE, f"field {name!r} must be a number, got {type(v).__name__}")
+    if type(v) is not float and not _fits_float(v):
+        raise ProtocolError(E_TYPE, f"field {name!r} is an integer literal beyond float64")
     f = float(v)
     if not math.isfinite(f):
         raise ProtocolError(E_NONFINITE, f"field {name!r} is not finite ({f})")
     return f
+
+
+def get_time(obj: Mapping[str, Any]) -> float:
+    """``t``: a finite number with ``|t| <= T_ABS_MAX`` (``out_of_range`` otherwise). How far it may
+    run ahead of the last accepted ``t`` is the rule of :func:`rta_service.service.agent.check_time`."""
+    t = get_float(obj, "t")
+    if abs(t) > T_ABS_MAX:
+        raise ProtocolError(E_RANGE, f"t {t} is outside [-{T_ABS_MAX:g}, {T_ABS_MAX:g}] s")
+    return t
+
+
+def get_flag(obj: Mapping[str, Any], name: str) -> bool:
+    """An optional boolean field (absent: False)."""
+    v = obj.get(name, False)
+    if type(v) is not bool:
+        raise ProtocolError(E_TYPE, f"field {name!r} must be true or false, got {type(v).__name__}")
+    return v
 
 
 def get_vector(obj: Mapping[str, Any], name: str, lengths: int | tuple[int, ...]) -> np.ndarray:
@@ -213,9 +266,9 @@ def get_vector(obj: Mapping[str, Any], name: str, lengths: int | tuple[int, ...]
                 raise ProtocolError(E_TYPE, f"{name}[{i}] must be a number, got {type(e).__name__}")
     try:
         arr = np.array(v, dtype=np.float64)
-    except OverflowError:  # an integer beyond float64
+    except OverflowError:  # an integer literal beyond float64
         bad = next(i for i, e in enumerate(v) if not _fits_float(e))
-        raise ProtocolError(E_NONFINITE, f"{name}[{bad}] is too large for a float64") from None
+        raise ProtocolError(E_TYPE, f"{name}[{bad}] is an integer literal beyond float64") from None
     if _any_nonfinite(arr):
         bad = int(np.flatnonzero(~np.isfinite(arr))[0])
         raise ProtocolError(E_NONFINITE, f"{name}[{bad}] is not finite ({arr[bad]})")
@@ -240,19 +293,20 @@ class FilterRequest:
     x: np.ndarray
     u_des: np.ndarray
     dt: float
+    strict_json: bool = False  # reply in strict JSON (non-finite numbers as null, listed in "nonfinite")
 
 
 def parse_filter_request(obj: Any, state_dim: int, control_dim: int) -> FilterRequest:
-    """Validate a decoded filter request (``{"v","seq","t","x","u_des","dt"}``)."""
+    """Validate a decoded filter request (``{"v","seq","t","x","u_des","dt"}``, ``"strict_json"`` optional)."""
     check_version(obj)
-    seq = get_int(obj, "seq")
-    t = get_float(obj, "t")
+    seq = get_seq(obj)
+    t = get_time(obj)
     x = get_vector(obj, "x", state_dim)
     u_des = get_vector(obj, "u_des", control_dim)
     dt = get_float(obj, "dt")
     if dt <= 0.0:
         raise ProtocolError(E_DT, f"dt must be > 0, got {dt}")
-    return FilterRequest(seq, t, x, u_des, dt)
+    return FilterRequest(seq, t, x, u_des, dt, get_flag(obj, "strict_json"))
 
 
 def decode_filter_request(payload: bytes, encoding: str, state_dim: int, control_dim: int) -> FilterRequest:
@@ -277,9 +331,39 @@ def encode_filter_request(seq: int, t: float, x, u_des, dt: float, encoding: str
     return dumps(msg, encoding, finite=_finite_sum(msg["x"] + msg["u_des"] + [msg["t"], msg["dt"]]))
 
 
-def encode_reply(reply: Mapping[str, Any], encoding: str = JSON) -> bytes:
-    """A reply or ``safe`` message, serialized (the fast encoder whenever every number is finite)."""
+def encode_reply(reply: Mapping[str, Any], encoding: str = JSON, *, strict_json: bool = False) -> bytes:
+    """A reply or ``safe`` message, serialized (the fast encoder whenever every number is finite).
+
+    ``strict_json`` (JSON only; msgpack carries NaN and ±inf as float64): every non-finite number is
+    written as ``null`` and the message gets ``"nonfinite"``, the list of those fields' paths."""
+    if strict_json and encoding == JSON:
+        return dumps_strict(reply, listed=True)
     return dumps(reply, encoding, finite=_finite_sum(list(reply["u"]) + list(reply["values"].values()) + [reply["latency_us"]]))
+
+
+def strict_copy(obj: Any, path: str = "", found: list[str] | None = None) -> tuple[Any, list[str]]:
+    """``obj`` with every non-finite float replaced by None, and the paths of those floats
+    (``values.wall``, ``u[1]``, ``layout.agents.a1.control_upper[0]``)."""
+    found = [] if found is None else found
+    if isinstance(obj, float):
+        if math.isfinite(obj):
+            return float(obj), found  # a numpy float64 too (orjson writes only plain floats)
+        found.append(path)
+        return None, found
+    if isinstance(obj, Mapping):
+        return {k: strict_copy(v, f"{path}.{k}" if path else str(k), found)[0] for k, v in obj.items()}, found
+    if isinstance(obj, (list, tuple)):
+        return [strict_copy(v, f"{path}[{i}]", found)[0] for i, v in enumerate(obj)], found
+    return obj, found
+
+
+def dumps_strict(obj: Mapping[str, Any], *, listed: bool = False) -> bytes:
+    """Strict JSON (RFC 8259: no NaN/Infinity literals): non-finite numbers as null; ``listed``
+    adds the field ``"nonfinite"`` with their paths (empty when there were none)."""
+    clean, found = strict_copy(obj)
+    if listed:
+        clean[NONFINITE_FIELD] = found
+    return orjson.dumps(clean)
 
 
 @dataclass(frozen=True)
@@ -292,7 +376,7 @@ class StateUpdate:
 def parse_state_update(obj: Any, own_dim: int, state_dim: int, shared_dim: int) -> StateUpdate:
     """``{"v":1, "t":float, "x":[own part | full state], "shared":[...]?}``."""
     check_version(obj)
-    t = get_float(obj, "t")
+    t = get_time(obj)
     x = get_vector(obj, "x", (own_dim, state_dim) if own_dim != state_dim else state_dim)
     shared = None
     if obj.get("shared") is not None:
@@ -306,18 +390,19 @@ class DesiredCommand:
     t: float
     u_des: np.ndarray
     dt: float
+    strict_json: bool = False  # publish the safe command in strict JSON
 
 
 def parse_desired(obj: Any, control_dim: int) -> DesiredCommand:
-    """``{"v":1, "seq":int, "t":float, "u_des":[...], "dt":float}``."""
+    """``{"v":1, "seq":int, "t":float, "u_des":[...], "dt":float}`` (``"strict_json"`` optional)."""
     check_version(obj)
-    seq = get_int(obj, "seq")
-    t = get_float(obj, "t")
+    seq = get_seq(obj)
+    t = get_time(obj)
     u_des = get_vector(obj, "u_des", control_dim)
     dt = get_float(obj, "dt")
     if dt <= 0.0:
         raise ProtocolError(E_DT, f"dt must be > 0, got {dt}")
-    return DesiredCommand(seq, t, u_des, dt)
+    return DesiredCommand(seq, t, u_des, dt, get_flag(obj, "strict_json"))
 
 
 def _tolist(a) -> list[float]:
@@ -325,7 +410,13 @@ def _tolist(a) -> list[float]:
 
 
 def result_to_reply(seq: int, result: Any, latency_us: float) -> dict:
-    """A reply (and ``safe`` stream) message from a filter result object."""
+    """A reply (and ``safe`` stream) message from a filter result object.
+
+    ``intervening`` (docs/protocol.md, "Filter request / reply"): the command is not the desired one passed through,
+    i.e. the filter moved it (``‖u − u_des‖ > ε``) **or** its own decision was not used (``fallback``
+    set, or ``status`` not ``"ok"``), even when the replacement happens to equal ``u_des``.
+    ``active``: the rows the filter reports binding for its own decision, whatever ``intervening``
+    is; empty when a fallback replaced that decision."""
     if type(result) is FilterResult:  # the library's own result: its fields already have the wire types
         u, active, values = result.u.tolist(), list(result.active), result.values
         intervening, status, fallback = result.intervening, result.status, result.fallback
@@ -335,6 +426,10 @@ def result_to_reply(seq: int, result: Any, latency_us: float) -> dict:
         values = {str(k): float(v) for k, v in (getattr(result, "values", None) or {}).items()}
         intervening, status = bool(result.intervening), str(result.status)
         fallback = None if result.fallback is None else str(result.fallback)
+    if fallback is not None or status != "ok":
+        intervening = True
+        if fallback is not None:
+            active = []
     return {
         "v": PROTOCOL_VERSION,
         "seq": int(seq),

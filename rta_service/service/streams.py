@@ -99,6 +99,17 @@ class StateAssembler:
         with self._lock:
             return self._t.get(agent)
 
+    def forget_times(self, agents: Iterable[str] | None = None) -> None:
+        """Forget the sender time stamps of these agents' parts (None: every part), so their next
+        state may start a new clock (a reset). The parts and their arrival times stay: freshness
+        is the service's clock, not the sender's."""
+        with self._lock:
+            if agents is None:
+                self._t.clear()
+            else:
+                for a in agents:
+                    self._t.pop(a, None)
+
     def is_fresh(self, agent: str, deadline: float, now: float | None = None) -> bool:
         return self.age(agent, now) <= deadline
 

@@ -14,6 +14,11 @@ declared last (its presence means every declaration is in place) and withdrawn
 first. The declarations are undone in reverse order by one
 :class:`contextlib.ExitStack`, whose bottom entry is the session itself
 (``zenoh.Session`` is a context manager). No exception leaves a Zenoh callback.
+
+Wildcards: a query or sample on a key expression with a wildcard chunk (``get("rta/**")``)
+reaches these declarations too. Only the status queryable answers it (with its own concrete
+key); the filter and reset queryables and the state/desired subscribers drop it, so it never
+steps a filter, resets anything, or reaches a handler with a ``*`` for an agent.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import zenoh
 from rta_service.service import protocol as P
 from rta_service.service.config import ZenohSettings, zenoh_config
 from rta_service.service.host import ServiceHost
-from rta_service.service.keyexpr import ANY_AGENT, ServiceKeys, agent_of, reset_agents
+from rta_service.service.keyexpr import ANY_AGENT, ServiceKeys, agent_of, is_wildcard, reset_agents
 
 log = logging.getLogger("rta_service.service")
 
@@ -80,6 +85,8 @@ class ZenohTransport:
     def _on_filter(self, query):
         try:
             key = query.key_expr
+            if is_wildcard(key):  # a discovery sweep, not a request: no answer, no state change
+                return
             payload = query.payload.to_bytes() if query.payload is not None else b""
             ok, body, enc = self.host.handle_filter(agent_of(key), payload, _encoding_name(query.encoding))
             if ok:
@@ -90,11 +97,11 @@ class ZenohTransport:
             log.exception("filter callback failed")
 
     @staticmethod
-    def _answer(query, ok: bool, body: bytes):
-        """Reply to a status or reset query (JSON); a failing reply becomes an error reply."""
+    def _answer(query, ok: bool, body: bytes, key: str):
+        """Reply to a status or reset query (JSON) on ``key``; a failing reply becomes an error reply."""
         try:
             if ok:
-                query.reply(query.key_expr, body, encoding=_JSON)
+                query.reply(key, body, encoding=_JSON)
             else:
                 query.reply_err(body, encoding=_JSON)
         except Exception as exc:  # noqa: BLE001
@@ -104,19 +111,32 @@ class ZenohTransport:
                 pass
 
     def _on_status(self, query):
-        self._answer(query, *self.host.handle_status())
+        # the status' own key: also the answer to a wildcard query (discovery) it matched
+        self._answer(query, *self.host.handle_status(), self.keys.status)
 
     def _on_reset(self, query):
-        self._answer(query, *self.host.handle_reset(reset_agents(query.key_expr)))
+        try:
+            key = query.key_expr
+            if is_wildcard(key):  # only a query on the exact reset key resets
+                return
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            ok, body = self.host.handle_reset(reset_agents(key), payload, _encoding_name(query.encoding))
+            self._answer(query, ok, body, str(key))
+        except Exception:  # noqa: BLE001
+            log.exception("reset callback failed")
 
     def _on_state(self, sample):
         try:
+            if is_wildcard(sample.key_expr):  # a put on a wildcard key names no agent
+                return
             self.host.handle_state(agent_of(sample.key_expr), sample.payload.to_bytes(), _encoding_name(sample.encoding))
         except Exception:  # noqa: BLE001
             log.exception("state callback failed")
 
     def _on_desired(self, sample):
         try:
+            if is_wildcard(sample.key_expr):
+                return
             self.host.handle_desired(agent_of(sample.key_expr), sample.payload.to_bytes(), _encoding_name(sample.encoding))
         except Exception:  # noqa: BLE001
             log.exception("desired callback failed")
