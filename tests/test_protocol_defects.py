@@ -324,8 +324,32 @@ def test_layout_of_a_zoo_scenario_comes_from_its_filters():
         "slice": list(range(*sc.agent_slices[agent].indices(sc.state_dim))),
         "control_lower": filt.system.control_lower.tolist(), "control_upper": filt.system.control_upper.tolist(),
         "constraints": list(filt.constraint_names), "rows": list(filt.row_labels)}
-    assert all(e["name"] is None and e["unit"] is None and e["part"] == agent for e in layout["state"])
+    assert [(e["name"], e["unit"], e["part"]) for e in layout["state"]] == [
+        ("x", "m", agent), ("y", "m", agent), ("vx", "m/s", agent), ("vy", "m/s", agent)]
+    assert [(e["name"], e["unit"]) for e in layout["control"]] == [("Fx", "N"), ("Fy", "N")]
     assert layout["fail_safe"] == "zero" and layout["dt"] == sc.dt
+
+
+def test_the_inspection_layout_names_every_entry():
+    from rta_service.zoo import get_scenario
+
+    sc = get_scenario("inspection", deputies=2)
+    host = ServiceHost(sc, ServiceConfig(scenario="inspection", warmup=False))
+    layout = P.loads(host.handle_status()[1])["layout"]
+    names = [e["name"] for e in layout["state"]]
+    assert names[:6] == ["deputy1.x", "deputy1.y", "deputy1.z", "deputy1.vx", "deputy1.vy", "deputy1.vz"]
+    assert names[-1] == "theta_sun" and layout["state"][-1] == {"index": 12, "name": "theta_sun", "unit": "rad",
+                                                                 "part": "shared"}
+    assert layout["parts"]["deputy2"] == list(range(6, 12))
+
+
+def test_a_scenario_with_labels_of_the_wrong_size_is_refused():
+    import dataclasses
+
+    from rta_service.zoo import integrators
+
+    with pytest.raises(ValueError, match="state_names must be 2 strings"):
+        dataclasses.replace(integrators.integrator(dim=1), state_names=["x"])
 
 
 def test_an_unbounded_control_is_null_in_the_strict_status():

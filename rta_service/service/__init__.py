@@ -22,7 +22,7 @@ implements :class:`~rta_service.service.host.Outlet` for the safe commands the
 host publishes on its own (see :mod:`rta_service.service.host`).
 
 The other modules: ``protocol`` (pure message codecs and validation, shared by
-service and client), ``config`` (TOML configuration), ``scenario`` (the
+service and client), ``layout`` (the status reply's state layout), ``config`` (TOML configuration), ``scenario`` (the
 scenario protocol the service needs), ``client`` (the Python client,
 :class:`~rta_service.service.client.RTAClient`), ``router`` (a Python Zenoh
 router), ``cli`` (``serve`` and ``router`` commands), ``demo`` (a small

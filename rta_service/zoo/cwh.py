@@ -15,7 +15,7 @@ import numpy as np
 import scipy.linalg
 
 import rta_service as rta
-from rta_service.zoo.scenario import Scenario, snorm, sroot, standard_factory
+from rta_service.zoo.scenario import Scenario, axis_labels, snorm, sroot, standard_factory
 
 MEAN_MOTION = 0.001027  # n [rad/s]
 MASS = 12.0  # m [kg]
@@ -354,11 +354,15 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
         return np.concatenate([np.concatenate([pos, vel], axis=2).reshape(count, -1), th], axis=1)
 
     agents = [f"deputy{i + 1}" for i in range(N)]
+    blocks = [axis_labels(f"{a}.", 3) for a in agents]
     return Scenario(
         name="inspection", agents=agents, state_dim=n_full, control_dim=3,
         agent_slices={a: slice(6 * i, 6 * i + 6) for i, a in enumerate(agents)}, shared_slice=slice(6 * N, 6 * N + 1),
         dt=1.0, x0=x0, A=A, B=B, c=c, primary_fn=primary, filter_factory=factory, agent_params=params,
         steps=steps, kinds=("explicit_asif",), options={"deputies": N, "hocbf": hocbf, "margin": margin}, sampler=sampler,
+        state_names=[n for names, _ in blocks for n in names] + ["theta_sun"],
+        state_units=[u for _, units in blocks for u in units] + ["rad"],
+        control_names=["Fx", "Fy", "Fz"], control_units=["N"] * 3,
     )
 
 
@@ -440,4 +444,6 @@ def docking(dim: int = 3, steps: int = 1500, x0=None, margin: float = 0.05) -> S
         x0=np.asarray(x0, np.float64), A=A, B=B, c=np.zeros(2 * dim), primary_fn=primary,
         filter_factory=standard_factory(system, explicit, implicit, backup, backup_window=60),
         agent_params=[None], steps=steps, options={"dim": dim}, sampler=sampler,
+        state_names=axis_labels("", dim)[0], state_units=axis_labels("", dim)[1],
+        control_names=[f"F{a}" for a in "xyz"[:dim]], control_units=["N"] * dim,
     )

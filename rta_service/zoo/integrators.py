@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import rta_service as rta
-from rta_service.zoo.scenario import Scenario, sroot, standard_factory
+from rta_service.zoo.scenario import Scenario, axis_labels, sroot, standard_factory
 
 WALL = 5.0
 U_MAX = 1.0
@@ -69,4 +69,6 @@ def integrator(dim: int = 1, steps: int = 200, x0=None) -> Scenario:
         c=np.zeros(2 * dim), primary_fn=primary,
         filter_factory=standard_factory(system, explicit, implicit, backup, backup_window=60),
         agent_params=[None], steps=steps, options={"dim": dim}, sampler=sampler,
+        state_names=axis_labels("", dim)[0], state_units=axis_labels("", dim)[1],
+        control_names=[f"a{a}" for a in "xyz"[:dim]], control_units=["m/s^2"] * dim,
     )

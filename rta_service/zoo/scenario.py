@@ -21,6 +21,12 @@ import rta_service as rta
 from rta_service import registry
 
 
+def axis_labels(prefix: str, dim: int) -> tuple[list[str], list[str]]:
+    """Names and units of a ``[position, velocity]`` block: ``<prefix>x, …, <prefix>vx, …`` in m and m/s."""
+    axes = "xyz"[:dim]
+    return ([f"{prefix}{a}" for a in axes] + [f"{prefix}v{a}" for a in axes], ["m"] * dim + ["m/s"] * dim)
+
+
 def sroot(z):
     """Signed square root ``sign(z)·sqrt(|z|)`` with a finite gradient at 0."""
     return jnp.sign(z) * jnp.sqrt(jnp.abs(z) + 1e-12)
@@ -59,11 +65,21 @@ class Scenario:
     kinds: tuple[str, ...] | None = None  # None: every kind registered when the scenario is built
     options: dict = field(default_factory=dict)
     sampler: Callable | None = None  # sampler(rng, count) -> (count, n) candidate initial states
+    # what each state entry and control is (the service's status ``layout``); None where not named
+    state_names: list[str] | None = None
+    state_units: list[str] | None = None
+    control_names: list[str] | None = None
+    control_units: list[str] | None = None
     _plant: Any = field(default=None, repr=False)
 
     def __post_init__(self):
         if self.kinds is None:
             self.kinds = registry.filter_kinds()
+        for what, size in (("state_names", self.state_dim), ("state_units", self.state_dim),
+                           ("control_names", self.control_dim), ("control_units", self.control_dim)):
+            labels = getattr(self, what)
+            if labels is not None and (len(labels) != size or not all(isinstance(v, str) for v in labels)):
+                raise ValueError(f"scenario {self.name!r}: {what} must be {size} strings, got {labels!r}")
         # exact ZOH, cached per dt; the constant drift rides along as an input held at 1
         self._plant = rta.LinearSystem(self.A, np.column_stack([self.B, self.c]))
         self.Ad, self.Bd, self.cd = self._zoh(self.dt)
