@@ -283,3 +283,32 @@ def test_huge_state_explicit_simplex_is_flagged():
     _assert_failed_closed(res, U_DES)
     assert res.status == "nonfinite" and res.fallback == "backup"
     np.testing.assert_allclose(res.u, [-1.0, 0.0, 0.0])
+
+
+def _nan_when_far(x, p):
+    """A wall constraint whose value is NaN beyond x = 5: a decision there cannot be checked."""
+    return jnp.where(x[0] > 5.0, jnp.nan, 9.0 - x[0] - x[1])
+
+
+@pytest.mark.parametrize("kind", ["asif", "asif-functional", "simplex"])
+def test_a_fallback_is_an_intervention_even_when_it_equals_the_desired_command(kind):
+    """The backup here commands exactly the desired command (-0.5): the decision failed, so it intervened."""
+    di = double_integrator()
+    c = rta.Constraint("wall", _nan_when_far, alpha=1.0)
+    same = rta.BackupController.stateless(lambda x, p: jnp.array([-0.5]), name="same")
+    x, u_des = np.array([6.0, 0.0]), np.array([-0.5])
+    if kind == "simplex":
+        f = rta.ExplicitSimplex(di, [c], same)
+    else:
+        f = rta.ExplicitASIF(di, [c], backup=same)
+    if kind == "asif-functional":
+        u, _, info = jax.jit(f.step)(f.init(), x, u_des, 0.1)
+        assert int(info.status) == rta.status.NONFINITE and bool(info.fallback)
+        assert np.array_equal(np.asarray(u), u_des) and bool(info.intervening)
+        return
+    r = f.filter(x, u_des, 0.1)
+    assert r.status == "nonfinite" and r.fallback == "backup" and r.mode == "backup"
+    assert np.array_equal(r.u, u_des)
+    assert r.intervening is True
+    ok = f.filter(np.array([0.0, 0.0]), u_des, 0.1)  # a checked decision that keeps u_des does not intervene
+    assert ok.status == "ok" and ok.fallback is None and ok.intervening is False

@@ -14,7 +14,7 @@ from rta_service import status as S
 from rta_service.backup import BackupController
 from rta_service.constraints import Constraint, InequalityRow, unique_names
 from rta_service.filters.base import RTAFilter
-from rta_service.filters.fail_safe import decide, is_intervening, prepare_inputs
+from rta_service.filters.fail_safe import decide, prepare_inputs
 from rta_service.filters.records import MODE_FAIL_SAFE, MODE_QP, MODE_RELAXED, SOURCE_NONE, FilterInfo
 from rta_service.filters.safety_qp import slack_layout, solve_safety_qp
 
@@ -150,7 +150,7 @@ class ExplicitASIF(RTAFilter):
         fs = self.system.clip(jnp.asarray(self.fail_safe, jnp.float64))
         u = jnp.where(ok, self.system.clip(jnp.where(jnp.isfinite(qp.u), qp.u, 0.0)), fs)
         mode = jnp.where(ok, MODE_RELAXED, MODE_FAIL_SAFE).astype(jnp.int32)
-        return u, mode, is_intervening(u, u_des)
+        return u, mode, jnp.bool_(True)  # it stands in for a failed decision: an intervention
 
     def fallback_action(self, state, x, p=None, u_des=None):
         """``(u, state', mode)``: the action a failed decision gets (see :meth:`RTAFilter.fallback_action`).

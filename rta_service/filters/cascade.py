@@ -66,13 +66,14 @@ class Cascade(RTAFilter):
         modes = jnp.stack([i.mode for i in infos])
         acted = modes != MODE_PRIMARY
         mode = jnp.where(jnp.any(acted), modes[len(modes) - 1 - jnp.argmax(acted[::-1])], MODE_PRIMARY)
+        fallback = jnp.any(jnp.stack([i.fallback for i in infos]))
         info = FilterInfo(
-            intervening=is_intervening(u, jnp.asarray(u_des, jnp.float64)),
+            intervening=is_intervening(u, jnp.asarray(u_des, jnp.float64)) | fallback,
             active=jnp.concatenate([i.active for i in infos]),
             h=jnp.concatenate([i.h for i in infos]),
             phi=jnp.concatenate([i.phi for i in infos]),
             status=status.astype(jnp.int32),
-            fallback=jnp.any(jnp.stack([i.fallback for i in infos])),
+            fallback=fallback,
             mode=mode.astype(jnp.int32),
             points=jnp.concatenate([i.points for i in infos]),
             source=jnp.max(jnp.stack([i.source for i in infos])).astype(jnp.int32),

@@ -110,6 +110,7 @@ def decide(system, u_des, u_candidate, status, mode_ok, fallback_fn, fail_safe, 
         )
     u = jnp.where(ok, system.clip(u_candidate), u_fb)
     c_next = jax.tree_util.tree_map(lambda fb, old: jnp.where(ok, old, fb), c_fb, c)
-    intervening = is_intervening(u, u_des)
-    mode = jnp.where(ok, jnp.where(intervening, mode_ok, MODE_PRIMARY), mode_fb).astype(jnp.int32)
+    moved = is_intervening(u, u_des)
+    intervening = moved | ~ok  # a fallback replaced the decision: an intervention, even if it equals u_des
+    mode = jnp.where(ok, jnp.where(moved, mode_ok, MODE_PRIMARY), mode_fb).astype(jnp.int32)
     return Decision(u, c_next, status.astype(jnp.int32), ~ok, mode, intervening)

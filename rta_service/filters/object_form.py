@@ -27,7 +27,6 @@ import numpy as np
 
 import rta_service._x64  # noqa: F401
 from rta_service import small
-from rta_service.filters.fail_safe import is_intervening
 from rta_service.filters.records import InvalidInputError, PackedLayout
 from rta_service.zoh import traced_dt
 
@@ -134,7 +133,8 @@ def flat_fallback_fn(fallback_action: Callable, flat: FlatState, layout: PackedL
 
     def flat_fallback(flat_state, x, u_des, p):
         u, state, mode = fallback_action(flat.unflatten(flat_state), x, p, u_des=u_des)
-        return layout.pack_fallback(flat.flatten(state), u, mode, is_intervening(u, u_des))
+        # this program runs only for a failed decision: the fallback is an intervention whatever u is
+        return layout.pack_fallback(flat.flatten(state), u, mode, jnp.bool_(True))
 
     return small.unroll_small_reductions(flat_fallback)
 

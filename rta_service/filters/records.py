@@ -50,7 +50,7 @@ class FilterInfo(NamedTuple):
     """The decision record of a functional ``step`` (a pytree of arrays).
 
     Attributes:
-        intervening: ``‖u − u_des‖ > ε``.
+        intervening: ``‖u − u_des‖ > ε``, or a fallback replaced the decision (``fallback``).
         active: bool per reported QP row (see ``row_labels``).
         h: each constraint's value h at ``x``.
         phi: each constraint's monitoring value φ at ``x``.
@@ -80,7 +80,9 @@ class FilterResult:
 
     Attributes:
         u: the safe action (numpy); always within the control bounds.
-        intervening: whether ``u`` differs from the desired command.
+        intervening: whether ``u`` differs from the desired command (by more than 1e-6), or a
+            fallback replaced the filter's decision (then ``True`` even if the backup's action
+            happens to equal the desired command).
         active: names of the active constraint rows.
         values: constraint name -> h at the current state.
         phi: constraint name -> φ (monitoring value) at the current state.

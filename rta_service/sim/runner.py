@@ -140,7 +140,7 @@ def make_step(scenario, filt, dt):
 
         # the cond keeps the gather and the loop out of steps where no agent fails (most of them)
         U, fstate, mode = jax.lax.cond(count > 0, apply, lambda carry: carry, (U, fstate, info.mode))
-        intervening = jax.vmap(is_intervening)(U, U_des)
+        intervening = jax.vmap(is_intervening)(U, U_des) | info.fallback
         return U, fstate, info._replace(mode=mode, intervening=intervening)
 
     def step(x, fstate, k):
