@@ -4,7 +4,8 @@ One name per option in every command: ``--filter-kind`` (``serve``,
 ``simulate``, ``verify``, ``cosim``), ``--service-name`` (the ``<svc>`` in
 ``rta/<svc>/...``: ``serve``, ``cosim``, ``demo``), ``--listen`` /
 ``--connect`` (Zenoh endpoints, repeatable or comma-separated) and
-``--zenoh-mode`` (``peer`` or ``client``). The choices come from
+``--zenoh-mode`` (``peer`` or ``client``), ``--lease-ms`` (the Zenoh link lease:
+``serve``, ``router``). The choices come from
 :mod:`rta_service.registry`, so a registered kind or scenario is accepted
 everywhere. Each command module turns its parsed flags into an options object
 and calls its ``main(options)``; nothing below the parser reads ``argparse``.
@@ -17,7 +18,8 @@ import sys
 from typing import Any, Callable
 
 from rta_service import registry
-from rta_service.service.config import DEFAULT_LISTEN, ConfigError, check_endpoint, check_service_name
+from rta_service.service.config import (DEFAULT_LEASE_MS, DEFAULT_LISTEN, LEASE_MS_RANGE, ConfigError, check_endpoint,
+                                        check_lease_ms, check_service_name)
 
 DEFAULT_FILTER_KIND = "explicit_asif"
 
@@ -63,6 +65,24 @@ def add_zenoh(p: argparse.ArgumentParser, *, listen_help: str, connect_help: str
                        help="Zenoh mode (default peer; client needs --connect to a router)")
 
 
+def add_lease(p: argparse.ArgumentParser, *, default_text: str = f"{DEFAULT_LEASE_MS}") -> None:
+    """``--lease-ms``, read as text and checked by :func:`lease_ms` (a bad value is a ConfigError naming the flag)."""
+    lo, hi = LEASE_MS_RANGE
+    p.add_argument("--lease-ms", dest="lease_ms", metavar="MS",
+                   help=f"Zenoh link lease this process announces, in ms ({lo} to {hi}; default {default_text}): "
+                        "a peer drops it after this long without hearing from it (stopped, hung, cut off)")
+
+
+def lease_ms(flag: str, value: str | None) -> int | None:
+    """The ``--lease-ms`` value as an integer, checked; ``None`` when the flag is absent."""
+    if value is None:
+        return None
+    text = value.strip()
+    if not (text.isascii() and text.isdigit()):
+        raise ConfigError(flag, f"must be an integer number of milliseconds, got {value!r}")
+    return check_lease_ms(flag, int(text))
+
+
 def endpoints(flag: str, values: list[str] | None) -> list[str] | None:
     """The endpoints of a repeatable, comma-separated flag, each checked; ``None`` when the flag is absent."""
     if values is None:
@@ -95,5 +115,5 @@ def command(options_from_args: Callable[[argparse.Namespace], Any], main: Callab
     return run
 
 
-__all__ = ["DEFAULT_FILTER_KIND", "DEFAULT_LISTEN", "ConfigError", "add_filter_kind", "add_scenario",
-           "add_service_name", "add_zenoh", "command", "endpoints", "service_name"]
+__all__ = ["DEFAULT_FILTER_KIND", "DEFAULT_LISTEN", "ConfigError", "add_filter_kind", "add_lease", "add_scenario",
+           "add_service_name", "add_zenoh", "command", "endpoints", "lease_ms", "service_name"]

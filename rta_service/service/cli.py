@@ -9,9 +9,10 @@ import logging
 import signal
 import sys
 import threading
+from dataclasses import dataclass
 
 from rta_service import flags
-from rta_service.service.config import DEFAULT_LISTEN, ConfigError, ServiceConfig
+from rta_service.service.config import DEFAULT_LEASE_MS, DEFAULT_LISTEN, ConfigError, ServiceConfig
 
 
 def _install_signals(stop: threading.Event) -> None:
@@ -59,6 +60,9 @@ def build_config(args) -> ServiceConfig:
         cfg.zenoh.connect = connect
     if args.no_listen:
         cfg.zenoh.listen = []
+    lease = flags.lease_ms("--lease-ms", args.lease_ms)
+    if lease is not None:
+        cfg.zenoh.lease_ms = lease
     if args.no_warmup:
         cfg.warmup = False
     if args.watchdog_period is not None:
@@ -107,25 +111,35 @@ def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
     return 0
 
 
-def router_endpoints(args) -> tuple[list[str], list[str]]:
-    """``router``'s ``(listen, connect)`` endpoints (raises ConfigError)."""
+@dataclass(frozen=True)
+class RouterOptions:
+    """What ``rta-service router`` runs: its endpoints and the link lease it announces."""
+
+    listen: list[str]
+    connect: list[str]
+    lease_ms: int = DEFAULT_LEASE_MS
+
+
+def router_options(args) -> RouterOptions:
+    """``router``'s options from its flags (raises ConfigError naming the flag)."""
     from rta_service.service.router import DEFAULT_ROUTER_LISTEN
 
-    return (flags.endpoints("--listen", args.listen) or [DEFAULT_ROUTER_LISTEN],
-            flags.endpoints("--connect", args.connect) or [])
+    lease = flags.lease_ms("--lease-ms", args.lease_ms)
+    return RouterOptions(flags.endpoints("--listen", args.listen) or [DEFAULT_ROUTER_LISTEN],
+                         flags.endpoints("--connect", args.connect) or [],
+                         DEFAULT_LEASE_MS if lease is None else lease)
 
 
-def router_main(endpoints: tuple[list[str], list[str]], stop: threading.Event | None = None) -> int:
-    """Route on ``listen`` (and to ``connect``), ``endpoints = (listen, connect)``, until ``stop`` is set
-    (default: until SIGINT/SIGTERM)."""
+def router_main(options: RouterOptions, stop: threading.Event | None = None) -> int:
+    """Route on ``options.listen`` (and to ``options.connect``) until ``stop`` is set (default: until
+    SIGINT/SIGTERM)."""
     from rta_service.service.router import run_router
 
-    listen, connect = endpoints
     if stop is None:
         stop = threading.Event()
         _install_signals(stop)
     try:
-        run_router(listen, connect, stop)
+        run_router(options.listen, options.connect, stop, lease_ms=options.lease_ms)
     except Exception as exc:  # noqa: BLE001
         print(f"rta-service router: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
@@ -146,6 +160,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--watchdog-period", dest="watchdog_period", type=float, help="watchdog check period in seconds")
     flags.add_zenoh(p, listen_help=f"Zenoh listen endpoint (default {DEFAULT_LISTEN})",
                     connect_help="Zenoh peer/router endpoint to connect to", mode=True, no_listen=True)
+    flags.add_lease(p, default_text=f"[zenoh] lease_ms, else {DEFAULT_LEASE_MS}")
     p.add_argument("--no-warmup", dest="no_warmup", action="store_true", help="skip compiling the filters at start-up")
     p.add_argument("--log-level", dest="log_level", default="warning")
     p.set_defaults(func=flags.command(configured, main))
@@ -153,4 +168,5 @@ def add_commands(subparsers) -> None:
     r = subparsers.add_parser("router", help="run a Zenoh router in this Python process")
     flags.add_zenoh(r, listen_help="listen endpoint (default tcp/127.0.0.1:7446)",
                     connect_help="other routers to connect to")
-    r.set_defaults(func=flags.command(router_endpoints, router_main))
+    flags.add_lease(r)
+    r.set_defaults(func=flags.command(router_options, router_main))

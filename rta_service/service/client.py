@@ -16,7 +16,17 @@ It lives beside the protocol it speaks: the messages come from
 Errors are typed: :class:`RTATimeout` (no answer within the timeout),
 :class:`RTAUnavailable` (no service answers on that key),
 :class:`RTARequestError` (the service rejected the request; ``.code`` is one
-of :data:`rta_service.service.protocol.ERROR_CODES`).
+of :data:`rta_service.service.protocol.ERROR_CODES`). A call never returns
+``None`` or an empty answer.
+
+How a query is read (what any client must do, docs/protocol.md "Transport"):
+replies are taken as they arrive (consolidation NONE), so the first replica to
+answer decides and a stopped one behind a router costs nothing; an OK reply is
+preferred to an error reply; a reply set that ends with no reply at all (in
+peer mode, what a killed service gives: no queryable is left on the key) is
+:class:`RTAUnavailable` at once, not a timeout; Zenoh's own ``Timeout`` error
+reply is :class:`RTATimeout`, or :class:`RTAUnavailable` when the liveliness
+token went away meanwhile (the service was dropped after its lease).
 """
 
 from __future__ import annotations
@@ -30,6 +40,7 @@ from typing import Any, Callable
 import numpy as np
 
 from rta_service.service import protocol as P
+from rta_service.service.config import DEFAULT_LEASE_MS, apply_lease, check_lease_ms
 from rta_service.service.keyexpr import ServiceKeys
 
 
@@ -74,10 +85,12 @@ class FilterReply:
                    float(obj["latency_us"]), obj)
 
 
-def _zconfig(mode: str, connect: list[str], listen: list[str] | None, connect_timeout_ms: int):
+def _zconfig(mode: str, connect: list[str], listen: list[str] | None, connect_timeout_ms: int,
+             lease_ms: int = DEFAULT_LEASE_MS):
     import zenoh
 
     c = zenoh.Config()
+    apply_lease(c, lease_ms)
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
     if connect:
@@ -92,6 +105,18 @@ def _zconfig(mode: str, connect: list[str], listen: list[str] | None, connect_ti
     return c
 
 
+def _service_error(body: bytes, encoding: Any) -> tuple[str, str] | None:
+    """``(code, message)`` when an error reply is the service's (an object with ``"error"``); None when
+    it is Zenoh's own (e.g. its ``Timeout`` reply, a plain string)."""
+    try:
+        obj = P.loads(body, P.normalize_encoding(encoding))
+    except Exception:  # noqa: BLE001 - not ours to read: Zenoh's
+        return None
+    if not isinstance(obj, dict) or "error" not in obj:
+        return None
+    return str(obj["error"]), str(obj.get("message", ""))
+
+
 class RTAClient:
     """Client of one service (``rta/<service>/...``).
 
@@ -103,12 +128,14 @@ class RTAClient:
         encoding: ``"json"`` (default) or ``"msgpack"``.
         retries: extra attempts on timeout/no answer (each within ``timeout``),
             used to ride over a replica going away.
+        lease_ms: the Zenoh link lease this client's session announces (the service or
+            router drops this client after that long without hearing from it).
         session: an already open ``zenoh.Session`` to use (not closed by us).
     """
 
     def __init__(self, connect: list[str] | str | None = None, service: str = "rta", *, mode: str = "peer",
                  listen: list[str] | None = None, timeout: float = 1.0, encoding: str = "json", retries: int = 0,
-                 connect_timeout_ms: int = -1, session=None):
+                 connect_timeout_ms: int = -1, lease_ms: int = DEFAULT_LEASE_MS, session=None):
         import zenoh
 
         self._zenoh = zenoh
@@ -123,8 +150,10 @@ class RTAClient:
             raise ValueError("encoding must be 'json' or 'msgpack'")
         self.encoding = P.MSGPACK if encoding == "msgpack" else P.JSON
         self._zenc = zenoh.Encoding(self.encoding)
+        lease_ms = check_lease_ms("lease_ms", lease_ms)
         self._own_session = session is None
-        self.session = session if session is not None else zenoh.open(_zconfig(mode, connect or [], listen, connect_timeout_ms))
+        self.session = session if session is not None else zenoh.open(
+            _zconfig(mode, connect or [], listen, connect_timeout_ms, lease_ms))
         self._seq: dict[str, int] = {}
         self._alive = threading.Event()
         self._alive_count = 0
@@ -155,38 +184,50 @@ class RTAClient:
 
     # ------------------------------------------------------------------ queries
     def _query(self, key: str, payload: bytes | None, timeout: float, encoding=None) -> tuple[bytes, Any]:
-        """First OK reply's (payload, encoding); raises typed errors."""
-        attempts = 1 + self.retries
-        last_exc: Exception | None = None
-        for _ in range(attempts):
-            t_end = time.monotonic() + timeout
-            kwargs = {"timeout": timeout}
-            if payload is not None:
-                kwargs["payload"] = payload
-                kwargs["encoding"] = encoding or self._zenc
-            replies = self.session.get(key, **kwargs)
-            err = None
-            got_any = False
-            for reply in replies:
-                got_any = True
-                if reply.ok is not None:
-                    return reply.ok.payload.to_bytes(), reply.ok.encoding
-                e = reply.err
-                if e is not None and err is None:
-                    err = e
-            if err is not None:
-                code, msg = P.parse_error(err.payload.to_bytes(), err.encoding)
-                if code == "timeout" or "timeout" in msg.lower() and code == P.E_INTERNAL:
-                    last_exc = RTATimeout(f"{key}: {msg}")
-                    continue
-                raise RTARequestError(code, msg)
-            if not got_any and time.monotonic() < t_end - 1e-3:
-                last_exc = RTAUnavailable(f"no service answers on {key}")
-                time.sleep(min(0.05, max(0.0, t_end - time.monotonic())))
-            else:
-                last_exc = RTATimeout(f"{key}: no reply within {timeout} s")
+        """The first OK reply's (payload, encoding), with ``retries`` more attempts on a timeout or an
+        empty reply set; raises RTARequestError, RTATimeout or RTAUnavailable, never returns nothing."""
+        last_exc: RTAError | None = None
+        for attempt in range(1 + self.retries):
+            if attempt and isinstance(last_exc, RTAUnavailable):
+                time.sleep(min(0.05, timeout))  # a moment for another replica's declarations to arrive
+            try:
+                return self._query_once(key, payload, timeout, encoding)
+            except (RTATimeout, RTAUnavailable) as exc:
+                last_exc = exc
         assert last_exc is not None
         raise last_exc
+
+    def _query_once(self, key: str, payload: bytes | None, timeout: float, encoding=None) -> tuple[bytes, Any]:
+        # consolidation NONE: each reply as it arrives. Zenoh's default for a plain key waits for
+        # every queryable that was sent the query to answer or time out, so one stopped replica
+        # behind a router held every answer of the live one to the full timeout (2 Hz at 0.5 s).
+        kwargs = {"timeout": timeout, "consolidation": self._zenoh.ConsolidationMode.NONE}
+        if payload is not None:
+            kwargs["payload"] = payload
+            kwargs["encoding"] = encoding or self._zenc
+        service_err: tuple[str, str] | None = None
+        transport_err: str | None = None
+        for reply in self.session.get(key, **kwargs):
+            ok = reply.ok
+            if ok is not None:  # the first OK decides; leaving the loop drops the other replies
+                return ok.payload.to_bytes(), ok.encoding
+            err = reply.err
+            if err is None:
+                continue
+            parsed = _service_error(err.payload.to_bytes(), err.encoding)
+            if parsed is None:  # Zenoh's own error reply, e.g. "Timeout": nobody answered in time
+                transport_err = err.payload.to_bytes().decode(errors="replace") or "error"
+            elif service_err is None:  # kept until the set ends: another replica may still say OK
+                service_err = parsed
+        if service_err is not None:
+            raise RTARequestError(*service_err)
+        if transport_err is not None:
+            if not self.alive:  # dropped meanwhile (its lease expired): not coming back for this request
+                raise RTAUnavailable(f"{key}: the service's liveliness token {self.keys.alive} went away "
+                                     f"while waiting ({transport_err})")
+            raise RTATimeout(f"{key}: no reply within {timeout} s ({transport_err})")
+        # an empty reply set: no queryable holds the key any more (in peer mode, a killed service)
+        raise RTAUnavailable(f"no service answers on {key} (empty reply set)")
 
     def _decode(self, body: bytes, enc) -> Any:
         return P.loads(body, P.normalize_encoding(enc))
@@ -216,18 +257,26 @@ class RTAClient:
         return self._decode(out, enc)
 
     def status_all(self, timeout: float | None = None) -> list[dict]:
-        """The status of every replica that answers."""
-        out = []
+        """The status of every replica that answers within the timeout (target ALL, consolidation
+        NONE); at least one: no answer at all is RTAUnavailable (empty reply set) or RTATimeout."""
+        out, timed_out = [], False
         for reply in self.session.get(self.keys.status, target=self._zenoh.QueryTarget.ALL, consolidation=self._zenoh.ConsolidationMode.NONE,
                                       timeout=self.timeout if timeout is None else timeout):
             if reply.ok is not None:
                 out.append(self._decode(reply.ok.payload.to_bytes(), reply.ok.encoding))
+            elif reply.err is not None and _service_error(reply.err.payload.to_bytes(), reply.err.encoding) is None:
+                timed_out = True
+        if not out:
+            if timed_out and self.alive:
+                raise RTATimeout(f"{self.keys.status}: no status reply within the timeout")
+            raise RTAUnavailable(f"no service answers on {self.keys.status}")
         return out
 
     def reset(self, agent: str | None = None, timeout: float | None = None) -> list[str]:
         """Reset the filter state and seq/t bookkeeping (one agent, or all)."""
         key = self.keys.reset if agent is None else self.keys.agent_reset(agent)
-        out, enc = self._query(key, None, self.timeout if timeout is None else timeout)
+        body = P.dumps({"v": P.PROTOCOL_VERSION}, P.JSON)  # the reset payload the protocol asks for
+        out, enc = self._query(key, body, self.timeout if timeout is None else timeout, encoding=self._zenoh.Encoding(P.JSON))
         if agent is None:
             self._seq.clear()
         else:

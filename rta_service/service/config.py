@@ -34,6 +34,8 @@ Every key is checked at start-up; an error names the offending key, e.g.
     connect = []
     multicast_scouting = false
     connect_timeout_ms = -1      # client mode: wait for a router (-1 = forever)
+    lease_ms = 1000              # a silent (hung, stopped, cut-off) session is dropped after this
+    keep_alive = 4               # keep-alive messages per lease (one every lease_ms / keep_alive)
     # extra = { "transport/unicast/lowlatency" = false }   # raw json5 keys
 """
 
@@ -45,6 +47,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+# The Zenoh link lease this session announces: a peer that hears nothing from it for this long
+# (no data, no keep-alive: the process is stopped, hung or cut off) drops it, with its queryables
+# and liveliness token. Zenoh's own default is 10 s, far too long for a control loop; 1 s with 4
+# keep-alives per lease never expired spuriously on loopback in our runs (docs/operations.md).
+DEFAULT_LEASE_MS = 1000
+DEFAULT_KEEP_ALIVE = 4
+LEASE_MS_RANGE = (100, 600_000)  # below 100 ms a scheduling hiccup can cost the link; above, 10 min
+KEEP_ALIVE_RANGE = (1, 10)  # keep-alives per lease (Zenoh's advice: 4, i.e. a link fails after 3.5 silent intervals)
+ZENOH_LEASE_KEY = "transport/link/tx/lease"  # the zenoh config keys (eclipse-zenoh 1.x, DEFAULT_CONFIG.json5)
+ZENOH_KEEP_ALIVE_KEY = "transport/link/tx/keep_alive"
 SHARED_PART = "shared"  # the name of the shared state entries (Scenario.shared_slice) as a part
 
 
@@ -61,6 +73,8 @@ class ZenohSettings:
     connect: list[str] = field(default_factory=list)
     multicast_scouting: bool = False
     connect_timeout_ms: int = -1
+    lease_ms: int = DEFAULT_LEASE_MS
+    keep_alive: int = DEFAULT_KEEP_ALIVE
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -96,7 +110,7 @@ _SECTIONS = {
     "filter": {"kind", "options"},
     "agents": {"names", "deadline", "deadlines", "part_deadlines"},
     "fail_safe": {"kind"},
-    "zenoh": {"mode", "listen", "connect", "multicast_scouting", "connect_timeout_ms", "extra"},
+    "zenoh": {"mode", "listen", "connect", "multicast_scouting", "connect_timeout_ms", "lease_ms", "keep_alive", "extra"},
 }
 
 
@@ -135,6 +149,23 @@ def check_endpoint(key: str, ep: str) -> str:
     if "/" not in ep or ep.split("/", 1)[0] not in ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws"):
         raise ConfigError(key, f"not a Zenoh endpoint like 'tcp/127.0.0.1:7447': {ep!r}")
     return ep
+
+
+def _int_in(key: str, v, bounds: tuple[int, int], unit: str = "") -> int:
+    lo, hi = bounds
+    if type(v) is not int or not lo <= v <= hi:  # type(): a bool or float is refused, not truncated
+        raise ConfigError(key, f"must be an integer from {lo} to {hi}{unit}, got {v!r}")
+    return v
+
+
+def check_lease_ms(key: str, v) -> int:
+    """The Zenoh link lease in ms: an integer in :data:`LEASE_MS_RANGE`."""
+    return _int_in(key, v, LEASE_MS_RANGE, " (milliseconds)")
+
+
+def check_keep_alive(key: str, v) -> int:
+    """Keep-alive messages per lease: an integer in :data:`KEEP_ALIVE_RANGE`."""
+    return _int_in(key, v, KEEP_ALIVE_RANGE, " (keep-alive messages per lease)")
 
 
 def from_dict(data: dict[str, Any], base: ServiceConfig | None = None) -> ServiceConfig:
@@ -213,8 +244,15 @@ def from_dict(data: dict[str, Any], base: ServiceConfig | None = None) -> Servic
         if type(v) is not int or (v < 0 and v != -1):
             raise ConfigError("zenoh.connect_timeout_ms", f"must be an integer >= 0 or -1, got {v!r}")
         cfg.zenoh.connect_timeout_ms = v
+    if "lease_ms" in z:
+        cfg.zenoh.lease_ms = check_lease_ms("zenoh.lease_ms", z["lease_ms"])
+    if "keep_alive" in z:
+        cfg.zenoh.keep_alive = check_keep_alive("zenoh.keep_alive", z["keep_alive"])
     if "extra" in z:
         cfg.zenoh.extra = _table("zenoh.extra", z["extra"])
+        for k, own in ((ZENOH_LEASE_KEY, "lease_ms"), (ZENOH_KEEP_ALIVE_KEY, "keep_alive")):
+            if k.strip("/") in (e.strip("/") for e in cfg.zenoh.extra):  # one way to set it, checked
+                raise ConfigError(f"zenoh.extra.{k}", f"set it with zenoh.{own} (checked), not in extra")
     return cfg
 
 
@@ -252,6 +290,14 @@ def check_against_scenario(cfg: ServiceConfig, scenario) -> list[str]:
     return agents
 
 
+def apply_lease(c, lease_ms: int, keep_alive: int = DEFAULT_KEEP_ALIVE) -> None:
+    """Set the link lease and keep-alive count on a ``zenoh.Config`` (every session we open: service,
+    router, client). The lease is the one this session *announces*: the other end drops it after
+    ``lease_ms`` of silence, so it is the stopped side's setting that bounds its detection."""
+    c.insert_json5(ZENOH_LEASE_KEY, str(int(lease_ms)))
+    c.insert_json5(ZENOH_KEEP_ALIVE_KEY, str(int(keep_alive)))
+
+
 def zenoh_config(z: ZenohSettings, mode: str | None = None):
     """A ``zenoh.Config`` from the settings (imported lazily)."""
     import json
@@ -269,6 +315,7 @@ def zenoh_config(z: ZenohSettings, mode: str | None = None):
     if m == "client":
         c.insert_json5("connect/timeout_ms", json.dumps(int(z.connect_timeout_ms)))
         c.insert_json5("connect/exit_on_failure", "false")
+    apply_lease(c, z.lease_ms, z.keep_alive)
     for k, v in z.extra.items():
         try:
             c.insert_json5(k, json.dumps(v))
