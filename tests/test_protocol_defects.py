@@ -105,12 +105,11 @@ def test_reset_acts_only_on_a_valid_v1_payload():
     assert ask(host, request(0, 0.0))[0]
     ok, out = host.handle_reset(None, b'{"v":1}', None)
     assert ok and P.loads(out)["reset"] == ["agent1", "agent2", "agent3"]
-    # v1 compatibility (this release's Python client sends no payload): empty reads as {"v": 1} ...
-    assert host.handle_reset(None, b"", None)[0] and host.handle_reset(None)[0]
-    # ... and a host that requires the payload refuses it
-    host.reset_requires_payload = True
-    ok, out = host.handle_reset(None, b"", None)
-    assert not ok and P.parse_error(out)[0] == P.E_DECODE
+    for empty in (b"", None):  # no payload is not {"v": 1}: refused, nothing reset
+        assert ask(host, request(1, 1.0))[0]
+        ok, out = host.handle_reset(None, empty, None)
+        assert not ok and P.parse_error(out)[0] == P.E_DECODE
+        assert host.agents["agent1"].last_seq == 1
 
 
 # ====================================================================== 2. reset clears t bookkeeping

@@ -97,11 +97,6 @@ class NullOutlet:
 class ServiceHost:
     """One filter per agent of a scenario, served to whatever transport calls it."""
 
-    # A reset query must carry {"v": 1}. False (protocol v1): an empty payload is read as
-    # {"v": 1} too, because this release's Python client (client.py) sends none; any other
-    # payload is refused and resets nothing.
-    reset_requires_payload = False
-
     def __init__(self, scenario: Scenario, cfg: ServiceConfig):
         self.scenario = scenario
         self.cfg = cfg
@@ -349,10 +344,8 @@ class ServiceHost:
         return list(names)
 
     def check_reset_payload(self, payload: bytes | None, encoding: Any = None) -> None:
-        """A reset acts only on ``{"v": 1}`` (see :attr:`reset_requires_payload` for an empty
-        payload); raises the payload's error code otherwise."""
-        if not payload and not self.reset_requires_payload:
-            return
+        """A reset acts only on ``{"v": 1}``; raises the payload's error code otherwise (an empty
+        payload: ``decode_error``)."""
         P.check_version(P.loads(payload or b"", P.normalize_encoding(encoding)))
 
     def handle_reset(self, agents: list[str] | None, payload: bytes | None = None, encoding: Any = None) -> tuple[bool, bytes]:
