@@ -385,9 +385,9 @@ def test_host_answers_malformed_requests_and_unknown_agents_with_error_codes():
     assert st["service_errors"] == {P.E_ENCODING: 1, P.E_UNKNOWN_AGENT: 1}
     assert st["instance"]["zid"] is None  # no transport attached
     # the reset and status replies a transport sends back
-    ok, out = host.handle_reset(["deputy9"])
+    ok, out = host.handle_reset(["deputy9"], b'{"v": 1}')
     assert not ok and P.parse_error(out)[0] == P.E_UNKNOWN_AGENT
-    ok, out = host.handle_reset(None)
+    ok, out = host.handle_reset(None, b'{"v": 1}')
     assert ok and P.loads(out)["reset"] == ["agent1", "agent2", "agent3"]
     ok, out = host.handle_status()
     assert ok and P.loads(out)["service_errors"] == {P.E_ENCODING: 1, P.E_UNKNOWN_AGENT: 2}

@@ -348,7 +348,7 @@ class ServiceHost:
         payload: ``decode_error``)."""
         P.check_version(P.loads(payload or b"", P.normalize_encoding(encoding)))
 
-    def handle_reset(self, agents: list[str] | None, payload: bytes | None = None, encoding: Any = None) -> tuple[bool, bytes]:
+    def handle_reset(self, agents: list[str] | None, payload: bytes | None, encoding: Any = None) -> tuple[bool, bytes]:
         """The reset reply (JSON) to a query on an exact reset key: (ok, body). Never raises.
         The transport calls it only for a query without wildcards (``keyexpr.is_wildcard``)."""
         try:
