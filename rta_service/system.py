@@ -132,8 +132,9 @@ class LinearSystem(ControlAffineSystem):
     tail is below float64 rounding for this ``A`` (every ``dt`` for a
     nilpotent ``A``); the object form, told that range while it traces
     (:class:`~rta_service.zoh.traced_dt`), runs a second program that takes
-    the matrix exponential for a ``dt`` beyond it. Both are in
-    :mod:`rta_service.zoh`.
+    the matrix exponential for a ``dt`` beyond it. A user's own jit with a
+    traced ``dt`` gets the series only for a nilpotent ``A`` (nothing checks
+    the range there), else the exponential. Both are in :mod:`rta_service.zoh`.
     """
 
     def __init__(self, A, B, u_min=None, u_max=None, params=None):

@@ -139,9 +139,10 @@ def exponential_for_traced_dt(series_dt_max: float) -> bool:
     """For a traced ``dt``: whether to take the exponential rather than a series exact up to ``series_dt_max``.
 
     Inside the object form's programs (:class:`traced_dt`) the series' range is reported and the
-    exponential is used only beyond it; anywhere else (a user's own jit with a traced ``dt``) always.
+    exponential is used only beyond it. Anywhere else (a user's own jit with a traced ``dt``) nothing
+    checks the range, so the series is used only where it has none (a nilpotent ``A``: integrators).
     """
     if _DT_TRACES:
         _DT_TRACES[-1]["limit"] = min(_DT_TRACES[-1]["limit"], series_dt_max)
         return _DT_TRACES[-1]["exact"]
-    return True  # a traced dt outside the object form: nothing checks its range, so be exact
+    return not math.isinf(series_dt_max)

@@ -145,3 +145,20 @@ def test_one_exponential_for_a_fixed_and_a_traced_dt():
         M = np.zeros((5, 5))
         M[:3, :3], M[:3, 3:] = A, B
         np.testing.assert_allclose(np.hstack([Ad, Bd]), scipy.linalg.expm(M * dt)[:3], rtol=1e-9, atol=1e-11)
+
+
+def test_a_user_jit_with_a_traced_dt_takes_the_series_only_where_it_is_exact():
+    """Outside the object form nothing checks the series' range: a nilpotent A (exact for every dt) gets the
+    series, any other A the exponential; both equal the fixed-dt table."""
+    import jax
+    import jax.numpy as jnp
+
+    integrator = rta.LinearSystem(np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]]))
+    damped = rta.LinearSystem(np.array([[0.0, 1.0], [-2.0, -0.3]]), np.array([[0.0], [1.0]]))
+    x, u = jnp.array([0.3, -1.2]), jnp.array([0.7])
+    for system, expm_expected in ((integrator, False), (damped, True)):
+        step = lambda dt, s=system: s.step(x, u, dt)  # noqa: E731
+        jaxpr = str(jax.make_jaxpr(step)(0.1))
+        assert ("_calc_P_Q" in jaxpr) is expm_expected, system.A  # jax.scipy.linalg.expm's Padé step
+        for dt in (0.1, 3.0, 40.0):
+            np.testing.assert_allclose(jax.jit(step)(dt), system.step(x, u, dt), rtol=1e-12, atol=1e-12)
