@@ -304,11 +304,11 @@ def test_a_fallback_is_an_intervention_even_when_it_equals_the_desired_command(k
     if kind == "asif-functional":
         u, _, info = jax.jit(f.step)(f.init(), x, u_des, 0.1)
         assert int(info.status) == rta.status.NONFINITE and bool(info.fallback)
-        assert np.array_equal(np.asarray(u), u_des) and bool(info.intervening)
+        assert np.array_equal(np.asarray(u), u_des) and bool(info.intervening) and not np.any(info.active)
         return
     r = f.filter(x, u_des, 0.1)
     assert r.status == "nonfinite" and r.fallback == "backup" and r.mode == "backup"
     assert np.array_equal(r.u, u_des)
-    assert r.intervening is True
+    assert r.intervening is True and r.active == ()  # its rows did not decide
     ok = f.filter(np.array([0.0, 0.0]), u_des, 0.1)  # a checked decision that keeps u_des does not intervene
     assert ok.status == "ok" and ok.fallback is None and ok.intervening is False

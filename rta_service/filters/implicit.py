@@ -216,7 +216,7 @@ class ImplicitSimplex(_Implicit):
         xr = jnp.asarray(x, jnp.float64)
         d = decide(self.system, jnp.asarray(u_des, jnp.float64), u, status, mode, self.backup, self.fail_safe, xr, state.c, p, defer=defer)
         h, phi = constraint_values_at(self.constraints, x_in, p)
-        info = FilterInfo(d.intervening, violated, h, phi, d.status, d.fallback, d.mode, points, source)
+        info = FilterInfo(d.intervening, violated & ~d.fallback, h, phi, d.status, d.fallback, d.mode, points, source)
         return d.u, state._replace(c=d.c), info
 
 

@@ -51,7 +51,8 @@ class FilterInfo(NamedTuple):
 
     Attributes:
         intervening: ``‖u − u_des‖ > ε``, or a fallback replaced the decision (``fallback``).
-        active: bool per reported QP row (see ``row_labels``).
+        active: bool per reported QP row (see ``row_labels``); all false when a fallback replaced
+            the decision (its rows were not what decided).
         h: each constraint's value h at ``x``.
         phi: each constraint's monitoring value φ at ``x``.
         status: a code from :mod:`rta_service.status`.
@@ -83,7 +84,7 @@ class FilterResult:
         intervening: whether ``u`` differs from the desired command (by more than 1e-6), or a
             fallback replaced the filter's decision (then ``True`` even if the backup's action
             happens to equal the desired command).
-        active: names of the active constraint rows.
+        active: names of the active constraint rows; empty when a fallback replaced the decision.
         values: constraint name -> h at the current state.
         phi: constraint name -> φ (monitoring value) at the current state.
         status: ``"ok"`` when the filter's own answer was used; otherwise the

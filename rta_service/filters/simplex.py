@@ -96,7 +96,7 @@ class ExplicitSimplex(RTAFilter):
         d = decide(self.system, jnp.asarray(u_des, jnp.float64), u, status, mode, self.backup, self.fail_safe, jnp.asarray(x, jnp.float64), state.c, p,
                    defer=defer_fallback)
         info = FilterInfo(
-            d.intervening, violated, h, phi, d.status, d.fallback, d.mode,
+            d.intervening, violated & ~d.fallback, h, phi, d.status, d.fallback, d.mode,
             jnp.full(len(self._names), -1, jnp.int32), jnp.int32(SOURCE_NONE),
         )
         return d.u, state._replace(c=d.c), info

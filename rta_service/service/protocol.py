@@ -417,19 +417,19 @@ def result_to_reply(seq: int, result: Any, latency_us: float) -> dict:
     set, or ``status`` not ``"ok"``), even when the replacement happens to equal ``u_des``.
     ``active``: the rows the filter reports binding for its own decision, whatever ``intervening``
     is; empty when a fallback replaced that decision."""
-    if type(result) is FilterResult:  # the library's own result: its fields already have the wire types
+    if type(result) is FilterResult:  # the library's own result: wire types, and these definitions already
         u, active, values = result.u.tolist(), list(result.active), result.values
         intervening, status, fallback = result.intervening, result.status, result.fallback
-    else:
+    else:  # another filter's result object: the definitions are applied here
         u = _tolist(result.u)
         active = [str(a) for a in (getattr(result, "active", None) or ())]
         values = {str(k): float(v) for k, v in (getattr(result, "values", None) or {}).items()}
         intervening, status = bool(result.intervening), str(result.status)
         fallback = None if result.fallback is None else str(result.fallback)
-    if fallback is not None or status != "ok":
-        intervening = True
-        if fallback is not None:
-            active = []
+        if fallback is not None or status != "ok":
+            intervening = True
+            if fallback is not None:
+                active = []
     return {
         "v": PROTOCOL_VERSION,
         "seq": int(seq),
