@@ -434,3 +434,25 @@ def test_host_streams_a_stale_part_to_the_fail_safe():
     c = host.status()["counters"]["agent1"]
     assert c["stale_state"] == 2 and c["watchdog"] == 1 and c["safe_published"] == 5
     assert host.status()["instance"]["zid"] == "test-instance"
+
+
+def test_a_transport_that_fails_to_open_closes_its_session(monkeypatch):
+    """A failure after the session opened (here: the host's start) undoes the declarations and closes it."""
+    from rta_service.service.keyexpr import ServiceKeys
+    from rta_service.service.zenoh_transport import ZenohTransport
+
+    sc, host = demo_host()
+    opened = []
+
+    def fail():
+        opened.append(transport.session)
+        raise RuntimeError("the host could not start")
+
+    monkeypatch.setattr(host, "start", fail)
+    from rta_service.cosim.service import free_port
+    from rta_service.service.config import ZenohSettings
+
+    transport = ZenohTransport(host, ServiceKeys("openfail"), ZenohSettings(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    with pytest.raises(RuntimeError, match="could not start"):
+        transport.open()
+    assert len(opened) == 1 and opened[0].is_closed()

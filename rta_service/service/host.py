@@ -242,14 +242,12 @@ class ServiceHost:
             now = time.monotonic()
             with rt.lock:
                 stale = [] if x is None else self.assembler.stale_parts(self.part_deadlines, now)
-                if x is None or not self.assembler.is_fresh(agent, rt.deadline, now) or stale:
-                    # own part stale: the watchdog's case; another part stale: stale_state
-                    if x is None:
-                        reason = P.FALLBACK_NO_STATE
-                    elif not self.assembler.is_fresh(agent, rt.deadline, now):
-                        reason = P.FALLBACK_WATCHDOG
-                    else:
-                        reason = P.FALLBACK_STALE
+                # own part stale: the watchdog's case; another part stale: stale_state
+                reason = (P.FALLBACK_NO_STATE if x is None
+                          else P.FALLBACK_WATCHDOG if not self.assembler.is_fresh(agent, rt.deadline, now)
+                          else P.FALLBACK_STALE if stale else None)
+                if reason is not None:
+                    if reason == P.FALLBACK_STALE:
                         rt.stale_state += 1
                     reply = P.fail_safe_reply(cmd.seq, self.fail_safe_u(agent, x if x is not None else self.assembler.latest()), reason,
                                               (time.perf_counter() - t0) * 1e6, stale=None if x is None else stale)

@@ -41,9 +41,14 @@ class RTAServer:
         return self.host.status()
 
     def start(self):
-        if self.cfg.warmup:
-            self.host.warmup()
-        self.transport.open()
+        """Warm the filters up and open the transport; a failure stops what was started and is raised."""
+        try:
+            if self.cfg.warmup:
+                self.host.warmup()
+            self.transport.open()
+        except BaseException:
+            self.stop()
+            raise
         return self
 
     def stop(self):
@@ -51,8 +56,7 @@ class RTAServer:
         if self._closed.is_set():
             return
         self._closed.set()
-        self.transport.close()
-        self.host.stop()  # the watchdog, also when start() failed before the transport started it
+        self.transport.close()  # stops the host's watchdog too (the transport started it)
 
     def describe(self) -> dict:
         return {"service": self.cfg.name, "scenario": str(getattr(self.scenario, "name", "?")), "agents": self.agent_names,
@@ -60,11 +64,7 @@ class RTAServer:
                 "key_prefix": self.prefix}
 
     def __enter__(self) -> "RTAServer":
-        try:
-            return self.start()
-        except BaseException:
-            self.stop()
-            raise
+        return self.start()
 
     def __exit__(self, *exc) -> None:
         self.stop()

@@ -143,7 +143,15 @@ class ZenohTransport:
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> "ZenohTransport":
-        """Open the session, declare everything, start the host, then declare the token."""
+        """Open the session, declare everything, start the host, then declare the token. A failure on the
+        way undoes what was done (declarations, the host's watchdog, the session) and is raised."""
+        try:
+            return self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self) -> "ZenohTransport":
         stack, keys = self._stack, self.keys
         self.session = s = stack.enter_context(zenoh.open(zenoh_config(self.settings)))
         stack.callback(self.host.stop)  # the watchdog stops before the session closes
@@ -174,11 +182,7 @@ class ZenohTransport:
             log.debug("closing the Zenoh session failed", exc_info=True)
 
     def __enter__(self) -> "ZenohTransport":
-        try:
-            return self.open()
-        except BaseException:
-            self.close()
-            raise
+        return self.open()
 
     def __exit__(self, *exc) -> None:
         self.close()
