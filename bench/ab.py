@@ -31,15 +31,21 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def baseline_tree(rev: str, into: Path, bench: str) -> Path:
-    """``into`` holding ``rta_base/`` and ``bench/<bench>.py`` of ``rev``, imports renamed; returns the bench file."""
-    blob = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "rta_service", f"bench/{bench}.py"], check=True,
-                          capture_output=True).stdout
+    """``into`` holding ``rta_base/`` and ``bench/`` of ``rev`` (benchmarks import each other), imports renamed;
+    returns the bench file."""
+    proc = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "rta_service", "bench"], capture_output=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"git archive {rev}: {proc.stderr.decode(errors='replace').strip()}")
+    blob = proc.stdout
     with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
         tar.extractall(into, filter="data")
     (into / "rta_service").rename(into / "rta_base")
-    for path in [*(into / "rta_base").rglob("*.py"), into / "bench" / f"{bench}.py"]:
+    for path in [*(into / "rta_base").rglob("*.py"), *(into / "bench").glob("*.py")]:
         path.write_text(path.read_text().replace("rta_service", "rta_base"))
-    return into / "bench" / f"{bench}.py"
+    script = into / "bench" / f"{bench}.py"
+    if not script.exists():
+        raise SystemExit(f"{rev} has no bench/{bench}.py")
+    return script
 
 
 def run_side(script: Path, args: list[str], env: dict) -> dict:

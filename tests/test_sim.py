@@ -8,6 +8,7 @@ import pytest
 
 from rta_service.cli import main
 from rta_service.sim import simulate_batch, simulate_loop, simulate_scan
+from rta_service.filters.fail_safe import is_intervening
 from rta_service.sim.runner import FALLBACK_BATCH, _stack_states, make_step
 from rta_service.zoo import get_scenario
 
@@ -108,6 +109,8 @@ def test_scan_fallback_only_for_failing_agents(failing):
     Ub, fsb, mode_b = jax.vmap(filt.fallback_action, in_axes=(0, None, 0))(fs0, x, P)
     np.testing.assert_allclose(np.asarray(U), np.where(need[:, None], Ub, u0), rtol=0, atol=1e-12)
     np.testing.assert_array_equal(np.asarray(info.mode), np.where(need, mode_b, info0.mode))
+    moved = np.asarray(jax.vmap(is_intervening)(U, U_des))
+    np.testing.assert_array_equal(np.asarray(info.intervening), moved | need)  # a fallback is an intervention
     for a, b, o in zip(jax.tree_util.tree_leaves(fs1), jax.tree_util.tree_leaves(fsb), jax.tree_util.tree_leaves(fs0)):
         np.testing.assert_array_equal(np.asarray(a), np.where(need.reshape((N,) + (1,) * (np.ndim(o) - 1)), b, o))
 

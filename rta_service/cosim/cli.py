@@ -134,11 +134,11 @@ def main(args: CosimOptions) -> int:
     demo = args.demo
     tag = "rta-service demo" if demo else "rta-service cosim"
     try:
+        if args.steps is not None and args.steps < 1:  # before any work (the FMU build, the service)
+            raise ValueError(f"--steps must be >= 1, got {args.steps}")
         fmu = args.fmu or build_fmu()
         sc = get_scenario(args.scenario)
         steps = sc.steps if args.steps is None else int(args.steps)
-        if steps < 1:
-            raise ValueError("--steps must be >= 1")
         kind = args.filter_kind
         params = {"m": float(args.mass), "n": 0.001027}
         desc = f"{'demo' if demo else 'cosim'} {sc.name}"
