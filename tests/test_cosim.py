@@ -146,7 +146,14 @@ def test_cosim_interrupt_stops_the_service(tmp_path, fmu):
         assert pid is not None, buf
         time.sleep(1.5)  # mid-run
         p.send_signal(signal.SIGINT)  # only to the co-simulation, not to the service's process
-        rc = p.wait(30)
+        # The promise is "an interrupt stops the service", not a latency: the budget covers the worst
+        # case of ServiceProcess.stop (15 s after SIGTERM, 10 s after SIGKILL) on a loaded CI machine.
+        try:
+            rc = p.wait(60)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            _, err = p.communicate(timeout=10)
+            raise AssertionError(f"cosim still running 60 s after SIGINT; its stderr:\n{buf}{err[-3000:]}")
     finally:
         if p.poll() is None:
             p.kill()
