@@ -84,6 +84,9 @@ class RawOutlet:
     def instance_id(self):
         return None
 
+    def replica(self):
+        return None
+
 
 # ====================================================================== 1. wildcards and reset
 def test_reset_acts_only_on_a_valid_v1_payload():

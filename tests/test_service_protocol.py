@@ -328,6 +328,9 @@ class RecordingOutlet:
     def instance_id(self):
         return "test-instance"
 
+    def replica(self):
+        return None
+
 
 def demo_host(**cfg):
     from rta_service.service.config import ServiceConfig

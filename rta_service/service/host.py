@@ -80,6 +80,9 @@ class Outlet(Protocol):
     def instance_id(self) -> str | None:
         """This instance's id on the transport (the status' ``instance.zid``), if any."""
 
+    def replica(self) -> dict | None:
+        """This instance's replica role (the status' ``replica``), or None where there are no replicas."""
+
 
 class NullOutlet:
     """No transport attached: unasked messages are dropped (and not counted as published)."""
@@ -91,6 +94,9 @@ class NullOutlet:
         return None
 
     def instance_id(self) -> str | None:
+        return None
+
+    def replica(self) -> dict | None:
         return None
 
 
@@ -309,6 +315,7 @@ class ServiceHost:
             "limits": {"seq_max": P.SEQ_MAX, "t_abs_max": P.T_ABS_MAX, "t_step_max": P.T_STEP_MAX},
             "layout": self.layout,
             "instance": {"pid": os.getpid(), "zid": self.outlet.instance_id()},
+            "replica": self.outlet.replica(),
             "uptime_s": 0.0 if self._started is None else time.monotonic() - self._started,
             "counters": {a: r.counters() for a, r in self.agents.items()},
             "service_errors": dict(self.service_errors),

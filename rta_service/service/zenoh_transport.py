@@ -81,6 +81,9 @@ class ZenohTransport:
     def instance_id(self) -> str | None:
         return None if self.session is None else str(self.session.zid())
 
+    def replica(self) -> dict | None:
+        return None
+
     # ------------------------------------------------------------------ callbacks
     def _on_filter(self, query):
         try:
