@@ -63,6 +63,11 @@ def build_config(args) -> ServiceConfig:
     lease = flags.lease_ms("--lease-ms", args.lease_ms)
     if lease is not None:
         cfg.zenoh.lease_ms = lease
+    if getattr(args, "zenoh_config", None):
+        cfg.zenoh.config_file = args.zenoh_config
+    if cfg.zenoh.config_file:  # read now: a missing or invalid file is a usage error before anything starts
+        C.zenoh_file_config("--zenoh-config" if getattr(args, "zenoh_config", None) else "zenoh.config_file",
+                            cfg.zenoh.config_file)
     if args.no_warmup:
         cfg.warmup = False
     if args.watchdog_period is not None:
@@ -161,6 +166,9 @@ def add_commands(subparsers) -> None:
     flags.add_zenoh(p, listen_help=f"Zenoh listen endpoint (default {DEFAULT_LISTEN})",
                     connect_help="Zenoh peer/router endpoint to connect to", mode=True, no_listen=True)
     flags.add_lease(p, default_text=f"[zenoh] lease_ms, else {DEFAULT_LEASE_MS}")
+    p.add_argument("--zenoh-config", dest="zenoh_config", metavar="FILE",
+                   help="Zenoh json5 config file as the base (TLS, user/password, access_control; docs/deploy.md); "
+                        "the endpoints, mode and lease given here or in [zenoh] are set over it")
     p.add_argument("--no-warmup", dest="no_warmup", action="store_true", help="skip compiling the filters at start-up")
     p.add_argument("--log-level", dest="log_level", default="warning")
     p.set_defaults(func=flags.command(configured, main))

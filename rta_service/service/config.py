@@ -37,11 +37,14 @@ Every key is checked at start-up; an error names the offending key, e.g.
     lease_ms = 1000              # a silent (hung, stopped, cut-off) session is dropped after this
     keep_alive = 4               # keep-alive messages per lease (one every lease_ms / keep_alive)
     # extra = { "transport/unicast/lowlatency" = false }   # raw json5 keys
+    # config_file = "/etc/rta/zenoh-service.json5"  # a Zenoh json5 config (TLS, user/password,
+    #                          # access_control) as the base; the keys above are set over it
 """
 
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from typing import Any
@@ -76,6 +79,7 @@ class ZenohSettings:
     lease_ms: int = DEFAULT_LEASE_MS
     keep_alive: int = DEFAULT_KEEP_ALIVE
     extra: dict[str, Any] = field(default_factory=dict)
+    config_file: str | None = None  # a Zenoh json5 config file: the base the keys above are set over
 
 
 @dataclass
@@ -110,7 +114,8 @@ _SECTIONS = {
     "filter": {"kind", "options"},
     "agents": {"names", "deadline", "deadlines", "part_deadlines"},
     "fail_safe": {"kind"},
-    "zenoh": {"mode", "listen", "connect", "multicast_scouting", "connect_timeout_ms", "lease_ms", "keep_alive", "extra"},
+    "zenoh": {"mode", "listen", "connect", "multicast_scouting", "connect_timeout_ms", "lease_ms", "keep_alive", "extra",
+              "config_file"},
 }
 
 
@@ -248,6 +253,8 @@ def from_dict(data: dict[str, Any], base: ServiceConfig | None = None) -> Servic
         cfg.zenoh.lease_ms = check_lease_ms("zenoh.lease_ms", z["lease_ms"])
     if "keep_alive" in z:
         cfg.zenoh.keep_alive = check_keep_alive("zenoh.keep_alive", z["keep_alive"])
+    if "config_file" in z:
+        cfg.zenoh.config_file = _str("zenoh.config_file", z["config_file"])
     if "extra" in z:
         cfg.zenoh.extra = _table("zenoh.extra", z["extra"])
         for k, own in ((ZENOH_LEASE_KEY, "lease_ms"), (ZENOH_KEEP_ALIVE_KEY, "keep_alive")):
@@ -298,13 +305,27 @@ def apply_lease(c, lease_ms: int, keep_alive: int = DEFAULT_KEEP_ALIVE) -> None:
     c.insert_json5(ZENOH_KEEP_ALIVE_KEY, str(int(keep_alive)))
 
 
+def zenoh_file_config(key: str, path: str):
+    """A ``zenoh.Config`` read from the json5 file ``path`` (Zenoh checks every key in it); a missing or
+    invalid file is a ConfigError at ``key`` naming the file. The file is data: nothing in it is run."""
+    import zenoh
+
+    if not os.path.isfile(path):
+        raise ConfigError(key, f"no such Zenoh config file {path!r}")
+    try:
+        return zenoh.Config.from_file(path)
+    except Exception as exc:  # noqa: BLE001 - zenoh's own message names the bad key
+        raise ConfigError(key, f"{path}: not a valid Zenoh config: {exc}") from None
+
+
 def zenoh_config(z: ZenohSettings, mode: str | None = None):
-    """A ``zenoh.Config`` from the settings (imported lazily)."""
+    """A ``zenoh.Config`` from the settings (imported lazily): ``config_file`` as the base (TLS, user/password,
+    access control), the settings' own keys set over it."""
     import json
 
     import zenoh
 
-    c = zenoh.Config()
+    c = zenoh_file_config("zenoh.config_file", z.config_file) if z.config_file else zenoh.Config()
     m = mode or z.mode
     c.insert_json5("mode", json.dumps(m))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
