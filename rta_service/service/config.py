@@ -39,6 +39,13 @@ Every key is checked at start-up; an error names the offending key, e.g.
     # extra = { "transport/unicast/lowlatency" = false }   # raw json5 keys
     # config_file = "/etc/rta/zenoh-service.json5"  # a Zenoh json5 config (TLS, user/password,
     #                          # access_control) as the base; the keys above are set over it
+
+    [audit]                      # the decision audit log (docs/audit.md); off unless path is set
+    path = "/var/log/rta/audit.log"
+    max_bytes = 67108864         # rotate when the current file would grow beyond this
+    keep = 8                     # files kept in all (the current one included)
+    flush_records = 256          # write a block once this many records are pending ...
+    flush_ms = 50                # ... or this long after the last write, whichever comes first
 """
 
 from __future__ import annotations
@@ -82,6 +89,30 @@ class ZenohSettings:
     config_file: str | None = None  # a Zenoh json5 config file: the base the keys above are set over
 
 
+AUDIT_MAX_BYTES_RANGE = (4096, 2**40)  # bytes per audit file
+AUDIT_KEEP_RANGE = (1, 10_000)  # audit files kept in all, the current one included
+AUDIT_FLUSH_RECORDS_RANGE = (1, 65_536)  # records per block
+AUDIT_FLUSH_MS_RANGE = (1, 60_000)  # ms between blocks at most
+
+
+@dataclass
+class AuditSettings:
+    """The decision audit log (docs/audit.md): off while ``path`` is None."""
+
+    path: str | None = None
+    max_bytes: int = 64 * 2**20
+    keep: int = 8
+    flush_records: int = 256
+    flush_ms: int = 50
+
+
+def check_audit_int(key: str, name: str, v) -> int:
+    """One of the audit log's integer settings (``name``: max_bytes, keep, flush_records, flush_ms), in its range."""
+    ranges = {"max_bytes": AUDIT_MAX_BYTES_RANGE, "keep": AUDIT_KEEP_RANGE,
+              "flush_records": AUDIT_FLUSH_RECORDS_RANGE, "flush_ms": AUDIT_FLUSH_MS_RANGE}
+    return _int_in(key, v, ranges[name])
+
+
 @dataclass
 class ServiceConfig:
     name: str = "rta"
@@ -97,6 +128,7 @@ class ServiceConfig:
     warmup: bool = True
     watchdog_period: float = 0.01
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    audit: AuditSettings = field(default_factory=AuditSettings)
 
     def deadline_for(self, agent: str) -> float:
         return float(self.deadlines.get(agent, self.deadline))
@@ -116,6 +148,7 @@ _SECTIONS = {
     "fail_safe": {"kind"},
     "zenoh": {"mode", "listen", "connect", "multicast_scouting", "connect_timeout_ms", "lease_ms", "keep_alive", "extra",
               "config_file"},
+    "audit": {"path", "max_bytes", "keep", "flush_records", "flush_ms"},
 }
 
 
@@ -260,6 +293,12 @@ def from_dict(data: dict[str, Any], base: ServiceConfig | None = None) -> Servic
         for k, own in ((ZENOH_LEASE_KEY, "lease_ms"), (ZENOH_KEEP_ALIVE_KEY, "keep_alive")):
             if k.strip("/") in (e.strip("/") for e in cfg.zenoh.extra):  # one way to set it, checked
                 raise ConfigError(f"zenoh.extra.{k}", f"set it with zenoh.{own} (checked), not in extra")
+    au = data.get("audit", {})
+    if "path" in au:
+        cfg.audit.path = _str("audit.path", au["path"])
+    for k in ("max_bytes", "keep", "flush_records", "flush_ms"):
+        if k in au:
+            setattr(cfg.audit, k, check_audit_int(f"audit.{k}", k, au[k]))
     return cfg
 
 
