@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import reprlib
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -95,6 +96,28 @@ REPLY_FIELDS = ("v", "seq", "u", "intervening", "active", "values", "status", "f
 NONFINITE_FIELD = "nonfinite"  # strict-JSON replies: the fields whose non-finite value was written as null
 
 
+MESSAGE_MAX = 512  # characters: the most an error reply's "message" holds (the rest is cut, and says so)
+
+# How an error message shows a bad value: bounded, whatever the sender put there (a 10 MB string or
+# a deeply nested array is not echoed back whole).
+_SHOW = reprlib.Repr()
+_SHOW.maxstring = _SHOW.maxother = 60
+_SHOW.maxlevel = 3
+
+
+def show(value: Any) -> str:
+    """A short, bounded ``repr`` of a received value, for an error message."""
+    return _SHOW.repr(value)
+
+
+def bounded(message: str) -> str:
+    """``message`` cut to :data:`MESSAGE_MAX` characters (a cut one ends by saying how much was cut)."""
+    if len(message) <= MESSAGE_MAX:
+        return message
+    keep = MESSAGE_MAX - 40  # the tail below is at most 32 characters (a cut count of up to 10 digits)
+    return f"{message[:keep]}... ({len(message) - keep} more characters)"
+
+
 class ProtocolError(ValueError):
     """A request that cannot be served; ``code`` is one of :data:`ERROR_CODES`."""
 
@@ -137,6 +160,30 @@ def dumps(obj: Mapping[str, Any], encoding: str = JSON, *, finite: bool = False)
     return json.dumps(obj, separators=(",", ":"), allow_nan=True).encode()
 
 
+class _BeyondFloat64:
+    """What the JSON reader makes of a number literal float64 cannot hold: an integer of more than
+    400 digits (Python refuses to convert over 4300 and would raise) or a float literal that
+    rounds to infinity (``1e400``). The field checks refuse it as ``bad_type``, naming the field."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "<number literal beyond float64>"
+
+
+BEYOND_FLOAT64 = _BeyondFloat64()
+_INT_DIGITS_MAX = 400  # digits: past float64's range (1.8e308) long before, and far below Python's 4300 limit
+
+
+def _json_int(literal: str):
+    return BEYOND_FLOAT64 if len(literal) > _INT_DIGITS_MAX else int(literal)
+
+
+def _json_float(literal: str):
+    f = float(literal)
+    return f if math.isfinite(f) else BEYOND_FLOAT64  # NaN/Infinity literals come via parse_constant, not here
+
+
 def _finite_sum(values) -> bool:
     # Overflow to inf only sends a finite message down the slower (still exact) path.
     return math.isfinite(sum(values))
@@ -158,15 +205,15 @@ def loads(payload: bytes, encoding: str = JSON) -> Any:
             text = payload.decode("utf-8")  # strict: json.loads would guess UTF-16/32 from the bytes
             if text.startswith("\ufeff"):
                 raise ValueError("a byte-order mark is not allowed (UTF-8 JSON without BOM)") from None
-            return json.loads(text)
+            return json.loads(text, parse_int=_json_int, parse_float=_json_float)
     except Exception as exc:  # noqa: BLE001 - any decoder failure is a decode error
         name = "msgpack" if encoding == MSGPACK else "UTF-8 JSON"
-        raise ProtocolError(E_DECODE, f"payload is not valid {name}: {exc}") from None
+        raise ProtocolError(E_DECODE, bounded(f"payload is not valid {name}: {str(exc) or type(exc).__name__}")) from None
 
 
 def error_payload(code: str, message: str, encoding: str = JSON) -> bytes:
-    """The body of an error reply: ``{"error": code, "message": text}``."""
-    return dumps({"v": PROTOCOL_VERSION, "error": code, "message": message}, encoding)
+    """The body of an error reply: ``{"error": code, "message": text}`` (at most :data:`MESSAGE_MAX` characters)."""
+    return dumps({"v": PROTOCOL_VERSION, "error": code, "message": bounded(message)}, encoding)
 
 
 def parse_error(payload: bytes, encoding: Any = None) -> tuple[str, str]:
@@ -199,7 +246,7 @@ def check_version(obj: Any) -> None:
         raise ProtocolError(E_NOT_OBJECT, f"message must be an object/map, got {type(obj).__name__}")
     v = _require(obj, "v")
     if type(v) is not int or v != PROTOCOL_VERSION:
-        raise ProtocolError(E_VERSION, f"unsupported protocol version {v!r}; this service speaks v={PROTOCOL_VERSION}")
+        raise ProtocolError(E_VERSION, f"unsupported protocol version {show(v)}; this service speaks v={PROTOCOL_VERSION}")
 
 
 _INT64_MIN, _UINT64_MAX = -(2**63), 2**64 - 1  # what msgpack (and orjson) carry as an integer
@@ -207,6 +254,8 @@ _INT64_MIN, _UINT64_MAX = -(2**63), 2**64 - 1  # what msgpack (and orjson) carry
 
 def get_int(obj: Mapping[str, Any], name: str) -> int:
     v = _require(obj, name)
+    if v is BEYOND_FLOAT64:
+        raise ProtocolError(E_TYPE, f"field {name!r} is an integer literal beyond 64 bits")
     if type(v) is not int:
         raise ProtocolError(E_TYPE, f"field {name!r} must be an integer, got {type(v).__name__}")
     if not _INT64_MIN <= v <= _UINT64_MAX:  # only the JSON fallback parser builds such an int
@@ -224,6 +273,8 @@ def get_seq(obj: Mapping[str, Any]) -> int:
 
 def get_float(obj: Mapping[str, Any], name: str) -> float:
     v = _require(obj, name)
+    if v is BEYOND_FLOAT64:
+        raise ProtocolError(E_TYPE, f"field {name!r} is a number literal beyond float64")
     if not _is_number(v):
         raise ProtocolError(E_TYPE, f"field {name!r} must be a number, got {type(v).__name__}")
     if type(v) is not float and not _fits_float(v):
@@ -262,6 +313,8 @@ def get_vector(obj: Mapping[str, Any], name: str, lengths: int | tuple[int, ...]
         raise ProtocolError(E_LENGTH, f"field {name!r} has {len(v)} entries, expected {want}")
     if not _PLAIN_NUMBER_TYPES.issuperset(map(type, v)):  # one C-level pass for the usual all-float case
         for i, e in enumerate(v):
+            if e is BEYOND_FLOAT64:
+                raise ProtocolError(E_TYPE, f"{name}[{i}] is a number literal beyond float64")
             if not _is_number(e):
                 raise ProtocolError(E_TYPE, f"{name}[{i}] must be a number, got {type(e).__name__}")
     try:
