@@ -659,7 +659,7 @@ def test_fmi3_load_errors(cwh3_path, tmp_path):
 
 def test_a_default_experiment_tolerance_reaches_the_setup_call(cwh_any_path, tmp_path):
     """fmpy reads ``tolerance`` as text; fmi2SetupExperiment / fmi3EnterInitializationMode take a double."""
-    f = _edit_md(cwh_any_path, tmp_path / "tol.fmu", lambda s: s.replace('stepSize="1"/>', 'stepSize="1" tolerance="1e-6"/>'))
+    f = _edit_md(cwh_any_path, tmp_path / "tol.fmu", lambda s: s.replace('stopTime="2000"/>', 'stopTime="2000" tolerance="1e-6"/>'))
     kw = dict(state=CWH_STATE, inputs=CWH_INPUTS, x0=X0)
     with FMUPropagator(f, **kw) as p, FMUPropagator(cwh_any_path, **kw) as q:
         assert p.model_description.defaultExperiment.tolerance == "1e-6"

@@ -88,7 +88,7 @@ def test_live_setters_and_rewind_place_the_state_live(tmp_path):
 def test_explicit_state_setters_win(tmp_path):
     m = resolved(fmi2_xml(tmp_path), state=["s", "w"], inputs=["f"], state_setters=["g", "k"])
     assert m.setter_names == ["g", "k"] and m.state_setting == "reinit"  # k is fixed: init-only
-    with pytest.raises(ValueError, match="one variable per state component"):
+    with pytest.raises(FMUVariableError, match="state_setters names 1 variable\\(s\\) for 2 state variable\\(s\\) \\(s, w\\)"):
         resolved(fmi2_xml(tmp_path), state=["s", "w"], inputs=["f"], state_setters=["g"])
     with pytest.raises(FMUVariableError, match="no variable named 'nope' \\(wanted as state setter\\)"):
         resolved(fmi2_xml(tmp_path), state=["s"], inputs=["f"], state_setters=["nope"])

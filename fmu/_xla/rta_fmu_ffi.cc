@@ -8,7 +8,9 @@
 //
 //   ptrs   u64[4]  component, set-real, doStep, get-real (raw FMI function pointers)
 //   cfg    s64[2]  FMI major version (2 or 3), substeps per step (nsub >= 1)
-//   vr_u   u32[m]  input value references      vr_x  u32[n]  state value references
+//   vr_u   u32[ku] input value references      vr_x  u32[kx] state value references
+//                  (FMI 2: ku = m, kx = n; FMI 3: ku <= m, kx <= n, as array variables
+//                  contribute all their elements: nValues = m, n)
 //   tt     f64[2]  current time, last successful time (FMI 3 early return)
 //   h      f64[]   substep size
 //   u      f64[m]  the control held over the step
@@ -58,14 +60,18 @@ ffi::Error CosimStep(ffi::Buffer<ffi::U64> ptrs, ffi::Buffer<ffi::S64> cfg, ffi:
                      ffi::ResultBuffer<ffi::S32> st_out) {
   if (ptrs.element_count() != 4 || cfg.element_count() != 2 || tt.element_count() != 2 ||
       st.element_count() != kNumFields || tt_out->element_count() != 2 || st_out->element_count() != kNumFields ||
-      u.element_count() != vr_u.element_count() || x_out->element_count() != vr_x.element_count()) {
+      u.element_count() < vr_u.element_count() || x_out->element_count() < vr_x.element_count()) {
     return ffi::Error::InvalidArgument("rta_fmu_cosim_step: operand shapes do not match");
   }
   const uint64_t* p = ptrs.typed_data();
   const int64_t fmi = cfg.typed_data()[0];
   const int64_t nsub = cfg.typed_data()[1];
   if (fmi != 2 && fmi != 3) return ffi::Error::InvalidArgument("rta_fmu_cosim_step: FMI version must be 2 or 3");
-  const size_t m = vr_u.element_count(), n = vr_x.element_count();
+  const size_t m = u.element_count(), n = x_out->element_count();
+  const size_t ku = vr_u.element_count(), kx = vr_x.element_count();
+  if (fmi == 2 && (ku != m || kx != n)) {
+    return ffi::Error::InvalidArgument("rta_fmu_cosim_step: FMI 2 takes one value per value reference");
+  }
   const int32_t* s_in = st.typed_data();
   int32_t* s = st_out->typed_data();
   for (int i = 0; i < kNumFields; ++i) s[i] = s_in[i];
@@ -120,7 +126,7 @@ ffi::Error CosimStep(ffi::Buffer<ffi::U64> ptrs, ffi::Buffer<ffi::S64> cfg, ffi:
     auto set = reinterpret_cast<Fmi3SetFloat64>(static_cast<uintptr_t>(p[1]));
     auto step = reinterpret_cast<Fmi3DoStep>(static_cast<uintptr_t>(p[2]));
     auto get = reinterpret_cast<Fmi3GetFloat64>(static_cast<uintptr_t>(p[3]));
-    status = set(comp, vu, m, u.typed_data(), m);
+    status = set(comp, vu, ku, u.typed_data(), m);
     note(status);
     if (status > kOkMax) return fail(kSet, status, 0);
     for (int64_t k = 0; k < nsub; ++k) {
@@ -136,7 +142,7 @@ ffi::Error CosimStep(ffi::Buffer<ffi::U64> ptrs, ffi::Buffer<ffi::S64> cfg, ffi:
       }
       t += hh;
     }
-    status = get(comp, vx, n, x, n);
+    status = get(comp, vx, kx, x, n);
     note(status);
     if (status > kOkMax) return fail(kGet, status, 0);
   }

@@ -27,7 +27,7 @@
     <Unit name="s"><BaseUnit s="1"/></Unit>
   </UnitDefinitions>
 
-  <DefaultExperiment startTime="0" stopTime="2000" stepSize="1"/>
+  <DefaultExperiment startTime="0" stopTime="2000"/>
 
   <ModelVariables>
     <!-- time -->

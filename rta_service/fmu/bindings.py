@@ -19,9 +19,35 @@ from .errors import FMUCallError, FMUPlatformError
 OK_MAX = 1  # fmi2OK/fmi3OK = 0, fmi2Warning/fmi3Warning = 1; anything above is a failure
 
 
+class FMULog(deque):
+    """An instance's FMU log: the last ``maxlen`` messages ``(status, text)``, and a *mark*.
+
+    :meth:`mark` is set when an operation (a rollout, a step, a reset, ...)
+    begins; :func:`log_tail` shows only what was logged since, so an error
+    never repeats the log lines of an earlier failure.
+    """
+
+    def __init__(self, maxlen: int = 20):
+        super().__init__((), maxlen)
+        self.count = 0  # messages ever appended
+        self.marked = 0  # ``count`` at the last mark
+
+    def append(self, item) -> None:
+        super().append(item)
+        self.count += 1
+
+    def mark(self) -> None:
+        self.marked = self.count
+
+    def since_mark(self) -> list:
+        k = min(len(self), self.count - self.marked)
+        return list(self)[len(self) - k:] if k > 0 else []
+
+
 def log_tail(log) -> str:
-    """The last few FMU log messages, for error details."""
-    return " | ".join(m for _, m in list(log)[-3:])
+    """The last few FMU log messages (since the log's mark, for an :class:`FMULog`), for error details."""
+    items = log.since_mark() if isinstance(log, FMULog) else list(log)
+    return " | ".join(m for _, m in items[-3:])
 
 
 # FMI 2 logging. fmpy's logger proxy is one C function with one Python logger
@@ -203,6 +229,9 @@ class _FMI2Binding(_Binding):
     def enter_init(self, tol: float | None, start_time: float) -> None:
         self._call("fmi2EnterInitializationMode")
 
+    def configure(self, structural) -> None:
+        """FMI 2 has no structural parameters (``resolve`` finds none)."""
+
     def serialize(self, state) -> bytes:
         return bytes(self.fmu.serializeFMUstate(state))
 
@@ -273,8 +302,9 @@ class _FMI3Binding(_Binding):
 
     @staticmethod
     def _scalar_call(raw) -> Callable:
+        # ``vrs`` comes from layout.vr_array, which carries nValues (array elements counted)
         def call(comp, vrs, nvr, values, _raw=raw):
-            return _raw(comp, vrs, nvr, values, nvr)
+            return _raw(comp, vrs, nvr, values, vrs.nvalues)
 
         return call
 
@@ -300,6 +330,19 @@ class _FMI3Binding(_Binding):
 
     def setup(self, tol: float | None, start_time: float) -> None:
         pass  # FMI 3 takes the experiment in fmi3EnterInitializationMode
+
+    def configure(self, structural) -> None:
+        """Write structural parameters ``[(variable, value), ...]`` in Configuration Mode (from Instantiated)."""
+        if not structural:
+            return
+        self._call("fmi3EnterConfigurationMode")
+        for v, value in structural:
+            ctype = getattr(ctypes, "c_" + v.type.lower().replace("float64", "double"))
+            name = f"fmi3Set{v.type}"
+            vr = (ctypes.c_uint * 1)(v.valueReference)
+            val = (ctype * 1)(float(value) if v.type == "Float64" else int(value))
+            self._call(name, vr, 1, val, 1)
+        self._call("fmi3ExitConfigurationMode")
 
     def enter_init(self, tol: float | None, start_time: float) -> None:
         self._call("fmi3EnterInitializationMode", tol is not None, tol or 0.0, start_time, False, 0.0)

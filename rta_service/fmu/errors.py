@@ -64,3 +64,13 @@ class FMUNonFiniteError(FMUCallError):
 
 class FMUBuildError(FMUError):
     """Compiling a source FMU failed."""
+
+
+class FMUStepSizeError(FMUError, ValueError):
+    """A ``doStep`` size the FMU cannot take: not a whole multiple of its fixed internal step, or a
+    change of step for an FMU that cannot vary it (see :mod:`rta_service.fmu.step_size`)."""
+
+
+class FMUStepSizeWarning(UserWarning):
+    """A ``doStep`` size the FMU may not take as asked (smaller than its DefaultExperiment stepSize, or
+    a refused size under ``step_check="warn"``)."""

@@ -34,6 +34,7 @@ import numpy as np
 
 from .bindings import OK_MAX, log_tail
 from .errors import FMUCallError, FMUNonFiniteError
+from .layout import flat_value, vr_array
 from .model import ResolvedModel
 
 _c_double_p = ctypes.POINTER(ctypes.c_double)
@@ -65,16 +66,14 @@ class NonFiniteStep(FMUNonFiniteError):
         super().__init__(msg, get_name)
 
 
-def _vr_array(vs):
-    return (ctypes.c_uint * max(1, len(vs)))(*[v.valueReference for v in vs])
-
-
 class FMUInstance:
     """An FMU instance (extracted, loaded, instantiated) with its value references and buffers.
 
     ``state_buf`` / ``input_buf`` / ``setter_buf`` / ``output_buf`` are the
     numpy arrays behind the raw calls' value pointers: write the input (or
     setter) buffer, then call; read the state (or output) buffer after.
+    ``n`` / ``m`` count values (FMI 3 array elements included), ``nvr_x`` /
+    ``nvr_u`` the variables (value references) behind them.
     """
 
     def __init__(self, model: ResolvedModel, log: deque, instance_name: str, label: str):
@@ -82,14 +81,16 @@ class FMUInstance:
         self.log = log
         self.instance_name = instance_name
         self.label = label  # the FMU's file name, for load errors
-        self.state_names = [v.name for v in model.state]
-        self.n, self.m = len(model.state), len(model.inputs)
-        self.vr_x, self.vr_u = _vr_array(model.state), _vr_array(model.inputs)
-        self.vr_set, self.vr_o = _vr_array(model.setters), _vr_array(model.outputs)
-        self.vr_x_np = np.array(list(self.vr_x)[: self.n], dtype=np.uint32)  # operands of the XLA engine
-        self.vr_u_np = np.array(list(self.vr_u)[: self.m], dtype=np.uint32)
+        self.state_names = model.state_names
+        self.n, self.m = model.n, model.m
+        self.nvr_x, self.nvr_u, self.nvr_o = len(model.state), len(model.inputs), len(model.outputs)
+        n_o = model.count(model.outputs)
+        self.vr_x, self.vr_u = vr_array(model.state, self.n), vr_array(model.inputs, self.m)
+        self.vr_set, self.vr_o = vr_array(model.setters, self.n), vr_array(model.outputs, n_o)
+        self.vr_x_np = np.array(list(self.vr_x)[: self.nvr_x], dtype=np.uint32)  # operands of the XLA engine
+        self.vr_u_np = np.array(list(self.vr_u)[: self.nvr_u], dtype=np.uint32)
         self.state_buf, self.input_buf = np.zeros(self.n), np.zeros(self.m)
-        self.setter_buf, self.output_buf = np.zeros(self.n), np.zeros(len(model.outputs))
+        self.setter_buf, self.output_buf = np.zeros(self.n), np.zeros(n_o)
         self.px, self.pu = self.state_buf.ctypes.data_as(_c_double_p), self.input_buf.ctypes.data_as(_c_double_p)
         self.ps, self.po = self.setter_buf.ctypes.data_as(_c_double_p), self.output_buf.ctypes.data_as(_c_double_p)
         self.unzipdir: str | None = None
@@ -132,9 +133,11 @@ class FMUInstance:
             self.unzipdir = None
 
     def initialize(self, x0, parameters: Mapping[str, float], overrides, start_time: float) -> None:
-        """Set up the experiment at ``start_time``, write parameters, overrides and (given ``x0``) the state
-        setters as start values, and run the initialisation mode: the FMU is then in Step Mode."""
+        """Set up the experiment at ``start_time``, write the structural parameters (FMI 3 Configuration
+        Mode), parameters, overrides and (given ``x0``) the state setters as start values, and run the
+        initialisation mode: the FMU is then in Step Mode."""
         tol, api = self.model.tolerance, self.api
+        api.configure(list(self.model.structural.values()))
         api.setup(tol, start_time)
         self.set_named(parameters)
         if overrides:
@@ -161,32 +164,34 @@ class FMUInstance:
     def write_setters(self, x) -> None:
         """Write ``x`` to the state setters."""
         self.setter_buf[:] = x
-        self.check(self.api.SET, self.f_set(self.comp, self.vr_set, self.n, self.ps))
+        self.check(self.api.SET, self.f_set(self.comp, self.vr_set, self.nvr_x, self.ps))
 
     def set_named(self, values: Mapping[str, float]) -> None:
-        """Write ``{name: value}`` (variables of the model description)."""
+        """Write ``{name: value}`` (variables of the model description; an array's value flattened row-major)."""
         if not values:
             return
-        vs = [self.model.by_name[n] for n in values]
-        vr = (ctypes.c_uint * len(vs))(*[v.valueReference for v in vs])
-        val = (ctypes.c_double * len(vs))(*[float(values[n]) for n in values])
-        self.check(self.api.SET, self.f_set(self.comp, vr, len(vs), val))
+        model = self.model
+        vs = [model.by_name[n] for n in values]
+        flat = [flat_value(n, values[n], model.shapes.get(n, ()), self.label) for n in values]
+        val = np.concatenate(flat) if len(flat) > 1 else flat[0]
+        vr = vr_array(vs, val.size)
+        self.check(self.api.SET, self.f_set(self.comp, vr, len(vs), val.ctypes.data_as(_c_double_p)))
 
     def get_values(self, variables) -> np.ndarray:
-        """Read the given variables (fmpy ``ModelVariable`` objects)."""
-        vr = (ctypes.c_uint * len(variables))(*[v.valueReference for v in variables])
-        out = np.zeros(len(variables))
+        """Read the given variables (fmpy ``ModelVariable`` objects; arrays flattened row-major)."""
+        out = np.zeros(self.model.count(variables))
+        vr = vr_array(variables, out.size)
         self.check(self.api.GET, self.f_get(self.comp, vr, len(variables), out.ctypes.data_as(_c_double_p)))
         return out
 
     def read_state(self) -> np.ndarray:
         """The state variables (a copy)."""
-        self.check(self.api.GET, self.f_get(self.comp, self.vr_x, self.n, self.px))
+        self.check(self.api.GET, self.f_get(self.comp, self.vr_x, self.nvr_x, self.px))
         return self.state_buf.copy()
 
     def read_outputs(self) -> list[float]:
-        """The output variables."""
-        self.check(self.api.GET, self.f_get(self.comp, self.vr_o, len(self.output_buf), self.po))
+        """The output variables (array elements flattened)."""
+        self.check(self.api.GET, self.f_get(self.comp, self.vr_o, self.nvr_o, self.po))
         return self.output_buf.tolist()
 
     def get_state(self):
@@ -236,7 +241,7 @@ class FMUInstance:
         and checks the whole trajectory after, as the XLA engine must.)
         """
         api, comp = self.api, self.comp
-        st = self.f_set(comp, self.vr_u, self.m, self.pu)
+        st = self.f_set(comp, self.vr_u, self.nvr_u, self.pu)
         if st > OK_MAX:
             raise FMUCallError(api.SET, st, log_tail(self.log))
         f_step = self.f_step
@@ -245,7 +250,7 @@ class FMUInstance:
             if st > OK_MAX:
                 raise FMUCallError(api.STEP, st, log_tail(self.log))
             t += h
-        st = self.f_get(comp, self.vr_x, self.n, self.px)
+        st = self.f_get(comp, self.vr_x, self.nvr_x, self.px)
         if st > OK_MAX:
             raise FMUCallError(api.GET, st, log_tail(self.log))
         if check_finite and not (finite(self.state_buf) and finite(self.input_buf)):

@@ -8,33 +8,42 @@ Nothing here loads the FMU's binary, so all of it runs (and is tested) on a
   :func:`check_platform`: the load checks that turn a bad file into a clear
   :class:`~rta_service.fmu.errors.FMUError` before fmpy sees it;
 - :func:`resolve`: the configuration by variable NAMES (state, inputs,
-  outputs, parameters, ``param_map``, ``state_setters``, ``mode``) checked
-  against the description and turned into a :class:`ResolvedModel`: the
-  variables by role (value references, types, start values are theirs), the
-  mode, and how a state ``x0`` is placed.
+  outputs, parameters, ``param_map``, ``state_setters``, ``mode``, the step
+  size rule) checked against the description and turned into a
+  :class:`ResolvedModel`: the variables by role (value references, types,
+  start values are theirs), their shapes, the mode, and how a state ``x0``
+  is placed. ``state`` / ``inputs`` not given are discovered from the
+  ``ModelStructure`` (:mod:`.discovery`).
 
-State variables, inputs and parameters must be scalar ``Real`` (FMI 2) or
-``Float64`` (FMI 3) variables.
+State variables, inputs and parameters are ``Real`` (FMI 2) or ``Float64``
+(FMI 3) variables, scalars or (FMI 3) arrays, flattened row-major
+(:mod:`.layout`); structural parameters (FMI 3 ``causality=
+"structuralParameter"``, ``Float64`` or integer) given in ``parameters``
+size the arrays and are written in Configuration Mode.
 
 Putting the FMU at an arbitrary state ``x0``
 --------------------------------------------
 A rollout from ``x0`` needs the FMU *at* ``x0``. For each state variable the
-propagator needs a *setter*: a variable that, when written, sets that state
-component. It is found as (first match wins):
+propagator needs a *setter*: a variable (of the state's shape) that, when
+written, sets that state component. It is found as (first match wins):
 
-1. ``state_setters=[...]`` given explicitly;
+1. ``state_setters=[...]`` given explicitly (one per state variable);
 2. the state variable itself, if it can be written in Step Mode
    (``causality="input"``, or ``causality="parameter"`` with
    ``variability="tunable"``);
 3. a variable named ``<state>0``, ``<state>_0`` or ``<state>_start`` (the usual
-   naming of start-value parameters).
+   naming of start-value parameters) that can be written in Step Mode;
+4. the state variable itself, if it can be written before initialisation
+   (``initial="exact"`` or ``"approx"``: how most FMUs declare their states,
+   outputs with a start value);
+5. a ``<state>0``-style parameter that can be written before initialisation.
 
 A setter is *live* when it can be written in Step Mode (input, or tunable
 parameter; the FMU must then treat the write as a re-seed of the state, as the
 bundled CWH FMU does for ``x0..vz0``), or *init-only* (a fixed parameter or a
 variable with ``initial="exact"/"approx"``, used as a start value on
-re-initialisation). Outputs of a generic FMU are never writable, so its state
-is placed either through live setters or by re-initialisation:
+re-initialisation). Outputs of a generic FMU are never writable in Step Mode,
+so its state is placed either through live setters or by re-initialisation:
 ``state_setting`` is ``"live"`` when every setter is live and the mode is
 ``"rewind"``, else ``"reinit"``.
 """
@@ -45,11 +54,14 @@ import os
 import pathlib
 import zipfile
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 from .bindings import BINDINGS
+from .discovery import discover_inputs, discover_state
 from .errors import FMUFormatError, FMUKindError, FMUNotFoundError, FMUPlatformError, FMUVariableError
+from .layout import INTEGER_TYPES, element_names, flat_value, is_array, shape_of, size_of
+from .step_size import StepRule
 
 MODES = ("auto", "rewind", "reinit")
 
@@ -138,7 +150,14 @@ def init_settable(v) -> bool:
 
 @dataclass(frozen=True)
 class ResolvedModel:
-    """A model description resolved against a configuration by names (fmpy ``ModelVariable`` objects by role)."""
+    """A model description resolved against a configuration by names (fmpy ``ModelVariable`` objects by role).
+
+    ``state`` / ``inputs`` / ``outputs`` / ``setters`` hold one variable each
+    (an FMI 3 array counts once); ``shapes`` gives every configured
+    variable's shape (``()``: scalar) with the structural parameters'
+    values, so ``n`` / ``m`` and ``state_names`` / ``input_names`` count the
+    elements (:mod:`.layout`).
+    """
 
     description: Any  # fmpy's ModelDescription
     binding: type  # the FMI binding class (bindings._FMI2Binding / _FMI3Binding)
@@ -146,12 +165,17 @@ class ResolvedModel:
     state: list
     inputs: list
     outputs: list
-    parameters: dict  # name -> variable, for the configured parameter values
-    setters: list  # one per state component (see the module docstring)
+    parameters: dict  # name -> variable, for the configured (non-structural) parameter values
+    setters: list  # one per state variable (see the module docstring)
     mode: str  # "rewind" or "reinit"
     state_setting: str  # "live" or "reinit"
     can_rewind: bool
     can_serialize: bool
+    shapes: dict = field(default_factory=dict)  # name -> shape of every configured variable
+    structural: dict = field(default_factory=dict)  # name -> (variable, value): set in Configuration Mode
+    parameter_values: dict = field(default_factory=dict)  # name -> flat float64 values (row-major)
+    discovered: tuple = ()  # which of "state", "inputs" came from the model description
+    step_rule: Any = None  # step_size.StepRule
 
     @property
     def fmi_version(self) -> str:
@@ -164,6 +188,32 @@ class ResolvedModel:
     @property
     def setter_names(self) -> list[str]:
         return [s.name for s in self.setters]
+
+    def size(self, v) -> int:
+        return size_of(self.shapes.get(v.name, ()))
+
+    def count(self, vs) -> int:
+        """The number of values of the variables ``vs`` (array elements counted)."""
+        return sum(self.size(v) for v in vs)
+
+    def element_names(self, vs) -> list[str]:
+        return [e for v in vs for e in element_names(v.name, self.shapes.get(v.name, ()))]
+
+    @property
+    def state_names(self) -> list[str]:
+        return self.element_names(self.state)
+
+    @property
+    def input_names(self) -> list[str]:
+        return self.element_names(self.inputs)
+
+    @property
+    def n(self) -> int:
+        return self.count(self.state)
+
+    @property
+    def m(self) -> int:
+        return self.count(self.inputs)
 
     @property
     def tolerance(self) -> float | None:
@@ -180,33 +230,69 @@ def resolve(
     binding: type,
     label: str,
     *,
-    state: Sequence[str],
-    inputs: Sequence[str],
+    state: Sequence[str] | None = None,
+    inputs: Sequence[str] | None = None,
     outputs: Sequence[str] = (),
-    parameters: Mapping[str, float] | None = None,
+    parameters: Mapping[str, Any] | None = None,
     param_map: Mapping[str, str] | None = None,
     state_setters: Sequence[str] | None = None,
     mode: str = "auto",
+    internal_step: Any = "auto",
+    step_check: str = "refuse",
 ) -> ResolvedModel:
     """Check the configured names against ``md`` and pick the mode and the state setters.
 
-    ``label`` names the FMU in error messages. Raises :class:`FMUVariableError`
-    for an unknown, mistyped, array or unwritable variable (listing what is
-    available), ``ValueError`` for a ``state_setters`` list of the wrong
-    length, :class:`FMUKindError` for ``mode="rewind"`` on an FMU that cannot
-    get and set its state.
+    ``label`` names the FMU in error messages. ``state`` / ``inputs``
+    ``None``: discovered from the model description (:mod:`.discovery`).
+    Raises :class:`FMUVariableError` for an unknown, mistyped or unwritable
+    variable (listing what is available), a parameter value of the wrong
+    shape, a ``state_setters`` list of the wrong length or shape, a state
+    that cannot be discovered or placed; :class:`FMUKindError` for
+    ``mode="rewind"`` on an FMU that cannot get and set its state.
     """
     by_name = {v.name: v for v in md.modelVariables}
+    by_vr = {}
+    for v in md.modelVariables:
+        by_vr.setdefault(v.valueReference, v)
     real = binding.real_type  # "Real" (FMI 2) / "Float64" (FMI 3)
+    discovered = []
+    if state is None:
+        state = discover_state(md, label)
+        discovered.append("state")
+    if inputs is None:
+        inputs = discover_inputs(md, real, label)
+        discovered.append("inputs")
 
-    def lookup(name: str, role: str):
+    def find(name: str, role: str):
         v = by_name.get(name)
         if v is None:
             raise FMUVariableError(f"{label}: no variable named {name!r} (wanted as {role}). Available: {describe_variables(md)}")
+        return v
+
+    # structural parameters first: they size the arrays
+    parameters = dict(parameters or {})
+    structural = {}
+    for n, value in parameters.items():
+        v = find(n, "parameter")
+        if v.causality == "structuralParameter":
+            if v.type not in (real, *INTEGER_TYPES) or is_array(v):
+                raise FMUVariableError(f"{label}: structural parameter {n!r} has type {v.type}"
+                                       f"{' (an array)' if is_array(v) else ''}; scalar {real} or integer ones only")
+            try:
+                ok = float(value) == float(value) and (v.type == real or float(value) == int(value))
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise FMUVariableError(f"{label}: structural parameter {n!r} ({v.type}) = {value!r} is not a valid value")
+            structural[n] = (v, value)
+    svalues = {n: val for n, (_, val) in structural.items()}
+    shapes: dict[str, tuple] = {}
+
+    def lookup(name: str, role: str):
+        v = find(name, role)
         if v.type != real:
             raise FMUVariableError(f"{label}: {role} variable {name!r} has type {v.type}, not {real}")
-        if getattr(v, "dimensions", None):
-            raise FMUVariableError(f"{label}: {role} variable {name!r} is an array; name scalar variables only")
+        shapes[name] = shape_of(v, svalues, by_vr, label)
         return v
 
     sv = [lookup(n, "state") for n in state]
@@ -218,19 +304,30 @@ def resolve(
                 "inputs must be causality='input' (or tunable parameters)"
             )
     ov = [lookup(n, "output") for n in outputs]
-    pv = {n: lookup(n, "parameter") for n in (parameters or {})}
-    for n, v in pv.items():
+    pv, values = {}, {}
+    for n, value in parameters.items():
+        if n in structural:
+            continue
+        v = lookup(n, "parameter")
         if not init_settable(v):
             raise FMUVariableError(f"{label}: {n!r} (causality={v.causality}) cannot be set")
+        pv[n] = v
+        values[n] = flat_value(n, value, shapes[n], label)
     for key, n in (param_map or {}).items():
         lookup(n, f"parameter for p[{key!r}]")
 
     if state_setters is not None:
         if len(state_setters) != len(sv):
-            raise ValueError("state_setters must name one variable per state component")
+            raise FMUVariableError(
+                f"{label}: state_setters names {len(state_setters)} variable(s) for {len(sv)} state variable(s) "
+                f"({', '.join(v.name for v in sv)}): name one setter per state variable, in the same order")
         setters = [lookup(n, "state setter") for n in state_setters]
+        for s, v in zip(setters, sv):
+            if shapes[s.name] != shapes[v.name]:
+                raise FMUVariableError(f"{label}: state setter {s.name!r} has shape {shapes[s.name]}, "
+                                       f"its state {v.name!r} has shape {shapes[v.name]}")
     else:
-        setters = [_find_setter(v, by_name, real) for v in sv]
+        setters = [_find_setter(v, by_name, real, shapes, svalues, by_vr, label) for v in sv]
 
     cs = md.coSimulation
     can_rewind = bool(cs.canGetAndSetFMUstate)
@@ -242,26 +339,40 @@ def resolve(
     if missing:
         raise FMUVariableError(
             f"{label}: cannot place state component(s) {', '.join(missing)}: the state variable is not "
-            "writable and no start-value parameter (<name>0, <name>_0, <name>_start) was found; pass "
+            "writable (neither an input or tunable parameter, nor initial=\"exact\"/\"approx\") and no "
+            "start-value parameter (<name>0, <name>_0, <name>_start) was found; pass "
             f"state_setters=[...]. Available: {describe_variables(md)}"
         )
     live = all(live_settable(s) for s in setters)
     return ResolvedModel(
         description=md, binding=binding, by_name=by_name, state=sv, inputs=iv, outputs=ov, parameters=pv,
         setters=setters, mode=chosen, state_setting="live" if (live and chosen == "rewind") else "reinit",
-        can_rewind=can_rewind, can_serialize=bool(cs.canSerializeFMUstate),
+        can_rewind=can_rewind, can_serialize=bool(cs.canSerializeFMUstate), shapes=shapes,
+        structural=structural, parameter_values=values, discovered=tuple(discovered),
+        step_rule=StepRule.from_description(md, label, internal_step, step_check),
     )
 
 
-def _find_setter(v, by_name: dict, real: str):
-    """The state variable itself when live-settable, else its start-value parameter, else ``None``."""
-    if live_settable(v):
-        return v
+def _find_setter(v, by_name: dict, real: str, shapes: dict, svalues: dict, by_vr: dict, label: str):
+    """The setter of state ``v``, first match wins: ``v`` itself when live-settable, a live start-value
+    parameter, ``v`` itself when settable before initialisation (``initial="exact"``/``"approx"``, as
+    most FMUs declare their states), an init-only start-value parameter; else ``None``."""
+    alts = []
     for alt in (f"{v.name}0", f"{v.name}_0", f"{v.name}_start"):
         a = by_name.get(alt)
-        if a is not None and a.type == real and not getattr(a, "dimensions", None) and init_settable(a):
+        if a is not None and a.type == real and init_settable(a):
+            shape = shape_of(a, svalues, by_vr, label)
+            if shape == shapes[v.name]:
+                shapes[alt] = shape
+                alts.append(a)
+    if live_settable(v):
+        return v
+    for a in alts:
+        if live_settable(a):
             return a
-    return None
+    if init_settable(v):
+        return v
+    return alts[0] if alts else None
 
 
 def open_model(path: pathlib.Path, **config) -> ResolvedModel:

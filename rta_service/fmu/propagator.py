@@ -67,7 +67,6 @@ from __future__ import annotations
 import math
 import os
 import pathlib
-from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -80,6 +79,7 @@ from rta_service.propagators import Trajectory
 from . import engines
 from . import xla_rollout as _xla
 from .errors import FMUCallError, FMUError, FMUKindError, FMUNonFiniteError, FMUVariableError
+from .bindings import FMULog
 from .instance import FMUInstance, NonFiniteStep, finite
 from .model import MODES, describe_variables, live_settable, open_model
 
@@ -100,10 +100,17 @@ class FMUPropagator:
 
     Args:
         path: the ``.fmu`` file (or an extracted FMU folder), FMI 2.0 or 3.0.
-        state: names of the variables that make up the state vector ``x``.
-        inputs: names of the input variables that make up ``u``.
+        state: names of the variables that make up the state vector ``x``
+            (FMI 3 arrays contribute their elements, row-major); ``None``
+            (default): the continuous states the FMU's ``ModelStructure``
+            lists (:mod:`rta_service.fmu.discovery`). ``prop.state_names``
+            lists the components.
+        inputs: names of the input variables that make up ``u``; ``None``:
+            every real-valued input of the FMU (``prop.input_names``).
         parameters: ``{name: value}`` set before initialisation (and after
-            every re-initialisation).
+            every re-initialisation); an array parameter takes an array (or
+            its row-major flattening); FMI 3 structural parameters (sizes)
+            are written first, in Configuration Mode.
         outputs: extra variable names readable with :meth:`read_outputs`.
         step_size: largest internal ``doStep`` size; a ``dt`` larger than it
             is split into equal sub-steps. ``None``: one ``doStep`` per ``dt``.
@@ -119,6 +126,14 @@ class FMUPropagator:
         u_min, u_max: bounds the backup's commands are clipped to during a
             rollout (as the JAX model and the sensitivities clip them;
             ``None``: the backup's output is used as is).
+        internal_step: the FMU's fixed internal step, where it does not
+            declare one itself (``"auto"``, default: FMI 3
+            ``fixedInternalStepSize`` if declared); ``None``: the FMU has no
+            fixed step (no check, no warning). See
+            :mod:`rta_service.fmu.step_size`.
+        step_check: ``"refuse"`` (default: a ``doStep`` size the FMU cannot
+            take raises :class:`~rta_service.fmu.errors.FMUStepSizeError`
+            at the first call with it), ``"warn"`` or ``"off"``.
         rollout_engine: how :meth:`rollout` steps the FMU. ``"xla"``: the
             whole rollout is one jitted ``lax.scan`` whose body evaluates the
             backup and calls the FMU through an XLA FFI custom call (C++,
@@ -136,8 +151,8 @@ class FMUPropagator:
         self,
         path: str | os.PathLike,
         *,
-        state: Sequence[str],
-        inputs: Sequence[str],
+        state: Sequence[str] | None = None,
+        inputs: Sequence[str] | None = None,
         parameters: Mapping[str, float] | None = None,
         outputs: Sequence[str] | None = None,
         step_size: float | None = None,
@@ -150,6 +165,8 @@ class FMUPropagator:
         u_min=None,
         u_max=None,
         rollout_engine: str = "auto",
+        internal_step="auto",
+        step_check: str = "refuse",
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be 'auto', 'rewind' or 'reinit', not {mode!r}")
@@ -158,8 +175,6 @@ class FMUPropagator:
         if step_size is not None and not (step_size > 0):
             raise ValueError("step_size must be positive")
         self.path = pathlib.Path(path)
-        self.state_names = list(state)
-        self.input_names = list(inputs)
         self.output_names = list(outputs or [])
         self.parameters = dict(parameters or {})
         self.param_map = dict(param_map or {})
@@ -170,22 +185,28 @@ class FMUPropagator:
         self.u_max = None if u_max is None else np.asarray(u_max, dtype=np.float64)
         self.last_error: str | None = None
         self.last_ok = True
-        self._log: deque = deque(maxlen=20)  # the FMU's log messages (status, text), newest last
+        self._log = FMULog(maxlen=20)  # the FMU's log messages (status, text), newest last
         self._closed = False
 
         model = open_model(
-            self.path, state=self.state_names, inputs=self.input_names, outputs=self.output_names,
-            parameters=self.parameters, param_map=self.param_map, state_setters=state_setters, mode=mode,
+            self.path, state=None if state is None else list(state), inputs=None if inputs is None else list(inputs),
+            outputs=self.output_names, parameters=self.parameters, param_map=self.param_map,
+            state_setters=state_setters, mode=mode, internal_step=internal_step, step_check=step_check,
         )
         self._model = model
+        self.state_names = model.state_names  # one per component (array elements: "x[1]", ...)
+        self.input_names = model.input_names
+        self.discovered = model.discovered  # which of "state", "inputs" the model description gave
+        self._param_values = model.parameter_values  # the non-structural parameters, flattened
+        self._step_plans: dict[float, tuple[int, float]] = {}  # dt -> (substeps, doStep size), checked
         self.model_description = model.description
         self.fmi_version = model.fmi_version
         self.model_identifier = model.model_identifier
         self.mode = model.mode
         self.state_setting = model.state_setting
         self.setter_names = model.setter_names
-        self.n = len(model.state)
-        self.m = len(model.inputs)
+        self.n = model.n
+        self.m = model.m
         self._instance = FMUInstance(model, self._log, instance_name, self.path.name)
 
         self.rollout_engine_note: str | None = None
@@ -203,7 +224,8 @@ class FMUPropagator:
 
         self._x_init = None if x0 is None else np.asarray(x0, dtype=np.float64).copy()
         if self._x_init is not None and self._x_init.shape != (self.n,):
-            raise ValueError(f"x0 must have shape ({self.n},)")
+            raise FMUVariableError(f"{self.path.name}: x0 has shape {self._x_init.shape}; the state "
+                                   f"({', '.join(self.state_names)}) has {self.n} components")
 
         try:
             self._instance.open(self.path)
@@ -219,16 +241,16 @@ class FMUPropagator:
     def _p_overrides(self, p) -> dict[str, float]:
         if not self.param_map or not isinstance(p, Mapping):
             return {}
-        return {fname: float(np.asarray(p[key])) for key, fname in self.param_map.items() if key in p}
+        return {fname: np.asarray(p[key], dtype=np.float64) for key, fname in self.param_map.items() if key in p}
 
     def _initialize(self, x0, overrides, start_time: float | None = None):
         """(Re-)initialise the current instance: parameters, overrides, start values at ``x0``."""
         t0 = self.start_time if start_time is None else start_time
-        self._instance.initialize(x0, self.parameters, overrides, t0)
+        self._instance.initialize(x0, self._param_values, overrides, t0)
 
     def _reinit(self, x0, overrides, start_time: float | None = None):
         t0 = self.start_time if start_time is None else start_time
-        self._instance.reinitialize(x0, self.parameters, overrides, t0)
+        self._instance.reinitialize(x0, self._param_values, overrides, t0)
 
     def _recover(self):
         """After a failure that rewinding could not undo: a fresh instance at the live state."""
@@ -237,10 +259,18 @@ class FMUPropagator:
         self._live_dirty = True  # the live state is re-seeded on the next advance()
 
     def _substeps(self, dt: float) -> tuple[int, float]:
-        if self.step_size is None or dt <= self.step_size:
-            return 1, dt
-        k = int(math.ceil(dt / self.step_size - 1e-12))
-        return k, dt / k
+        """``(substeps, doStep size)`` for a step of ``dt``, checked against the FMU's step rule once per ``dt``."""
+        plan = self._step_plans.get(dt)
+        if plan is None:
+            if self.step_size is None or dt <= self.step_size:
+                plan = 1, dt
+            else:
+                k = int(math.ceil(dt / self.step_size - 1e-12))
+                plan = k, dt / k
+            self._model.step_rule.check(plan[1])  # raises FMUStepSizeError for a step the FMU cannot take
+            if len(self._step_plans) < 64:
+                self._step_plans[dt] = plan
+        return plan
 
     def _ensure_open(self):
         if self._closed or self._instance.fmu is None:
@@ -261,6 +291,7 @@ class FMUPropagator:
         the instance is re-created; a failing restore re-creates it too.
         """
         self._ensure_open()
+        self._log.mark()  # this rollout's errors show this rollout's log lines only
         inst = self._instance
         nsub, h = self._substeps(float(dt))
         overrides = self._p_overrides(p)
@@ -326,6 +357,7 @@ class FMUPropagator:
     def _step_fast(self, x, u, dt: float) -> np.ndarray:
         """``step`` for rewind mode with live setters: save the FMU state, place, step, rewind."""
         inst = self._instance
+        self._log.mark()
         inst.input_buf[:] = u
         nsub, h = self._substeps(dt)
         try:
@@ -412,6 +444,7 @@ class FMUPropagator:
         the FMU there on the next ``advance``.
         """
         self._ensure_open()
+        self._log.mark()
         if self._live_dirty:
             self._reseed_live()
         inst = self._instance
@@ -435,6 +468,7 @@ class FMUPropagator:
     def reset(self, x0=None) -> np.ndarray:
         """Re-initialise the live FMU (time ``start_time``) at ``x0`` (default: the initial ``x0``)."""
         self._ensure_open()
+        self._log.mark()
         inst = self._instance
         x = self._x_init if x0 is None else np.asarray(x0, dtype=np.float64).reshape(self.n)
         if x is not None and not finite(x):
