@@ -72,7 +72,47 @@ def build_config(args) -> ServiceConfig:
         cfg.warmup = False
     if args.watchdog_period is not None:
         cfg.watchdog_period = args.watchdog_period
+    audit_flags(args, cfg)
     return cfg
+
+
+_AUDIT_FLAGS = {"max_bytes": "--audit-max-bytes", "keep": "--audit-keep", "flush_records": "--audit-flush-records",
+                "flush_ms": "--audit-flush-ms"}
+
+
+def audit_flags(args, cfg: ServiceConfig) -> None:
+    """``--audit-log`` and its settings over ``[audit]`` (each checked, a bad one names its flag)."""
+    from rta_service.service.config import check_audit_int
+
+    if getattr(args, "audit_log", None):
+        cfg.audit.path = args.audit_log
+    for name, flag in _AUDIT_FLAGS.items():
+        v = getattr(args, "audit_" + name, None)
+        if v is not None:
+            setattr(cfg.audit, name, check_audit_int(flag, name, v))
+
+
+def _add_audit_flags(p) -> None:
+    p.add_argument("--audit-log", dest="audit_log", metavar="PATH",
+                   help="append every decision to this rotating audit log (docs/audit.md; default: [audit] path, else off)")
+    p.add_argument("--audit-max-bytes", dest="audit_max_bytes", type=int, metavar="N", help="rotate at this file size")
+    p.add_argument("--audit-keep", dest="audit_keep", type=int, metavar="N", help="audit files kept, the current one included")
+    p.add_argument("--audit-flush-records", dest="audit_flush_records", type=int, metavar="N",
+                   help="write a block once this many records are pending")
+    p.add_argument("--audit-flush-ms", dest="audit_flush_ms", type=int, metavar="MS",
+                   help="write a block at least this often (ms)")
+
+
+def _replay_options(args):
+    from rta_service.service.replay import ReplayOptions
+
+    return ReplayOptions(list(args.logs), bool(args.json))
+
+
+def _replay_main(options) -> int:
+    from rta_service.service.replay import main as replay_main
+
+    return replay_main(options)
 
 
 def configured(args) -> ServiceConfig:
@@ -171,7 +211,16 @@ def add_commands(subparsers) -> None:
                         "the endpoints, mode and lease given here or in [zenoh] are set over it")
     p.add_argument("--no-warmup", dest="no_warmup", action="store_true", help="skip compiling the filters at start-up")
     p.add_argument("--log-level", dest="log_level", default="warning")
+    _add_audit_flags(p)
     p.set_defaults(func=flags.command(configured, main))
+
+    rp = subparsers.add_parser("replay", help="recompute every decision of an audit log and report any that differ",
+                               description="Rebuild the filters from an audit log's header and recompute every decision "
+                                           "(docs/audit.md). Exit 0: all bit-identical; 1: a difference or missing "
+                                           "records; 2: a bad or corrupt log.")
+    rp.add_argument("logs", nargs="+", metavar="LOG", help="audit log files (a rotated set in any order)")
+    rp.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    rp.set_defaults(func=flags.command(_replay_options, _replay_main))
 
     r = subparsers.add_parser("router", help="run a Zenoh router in this Python process")
     flags.add_zenoh(r, listen_help="listen endpoint (default tcp/127.0.0.1:7446)",

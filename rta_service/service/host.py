@@ -30,6 +30,10 @@ error message, and is counted). The desired command is never passed through
 unchecked: if the filter raises unexpectedly the reply carries the agent's
 backup action (or, when that cannot be computed, the fail-safe command) with
 ``fallback = "internal_error"``.
+
+Audit (docs/audit.md): every decision, reset and refused request is handed to the audit log
+(:mod:`~rta_service.service.audit`) as a tuple of references, under the agent's lock, so each
+agent's records are in the order of its decisions; encoding and I/O are the writer thread's.
 """
 
 from __future__ import annotations
@@ -43,8 +47,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from rta_service.service import audit_format as AF
 from rta_service.service import protocol as P
 from rta_service.service.agent import AgentRuntime, check_time
+from rta_service.service.audit import AuditLog, NullAudit, header_for
 from rta_service.service.config import ServiceConfig, check_against_scenario
 from rta_service.service.fail_safe import FailSafeCommands
 from rta_service.service.layout import state_layout
@@ -125,10 +131,20 @@ class ServiceHost:
         self.outlet: Outlet = NullOutlet()
         self._started: float | None = None
         self.layout = state_layout(scenario, self.agents, cfg.fail_safe)  # static: built once
+        # last: a path that cannot be opened is a start-up error once the filters are known to build
+        self.audit = (AuditLog(cfg.audit, header_for(cfg, scenario, self.agent_names, _package_version()))
+                      if cfg.audit.path else NullAudit())
 
     def attach(self, outlet: Outlet) -> None:
         """Send the unasked messages (safe, watchdog, stream errors) through ``outlet``."""
         self.outlet = outlet
+        self.audit.bind(lambda: (outlet.instance_id(), outlet.replica()))
+
+    def _record(self, kind: str, op: str, agent: str, seq=None, t=None, x=None, u_des=None, dt=None,
+                reply: dict | None = None, code: str | None = None, message: str | None = None) -> None:
+        """Hand one record to the audit log (references only: the arrays are the request's own,
+        the reply is not changed after this)."""
+        self.audit.put((kind, op, agent, seq, t, x, u_des, dt, reply, code, message, time.time()))
 
     # ------------------------------------------------------------------ fail-safe commands
     def fail_safe_u(self, agent: str, x: np.ndarray | None) -> np.ndarray:
@@ -140,13 +156,33 @@ class ServiceHost:
         return self.fail_safes.internal_error(rt.name, rt.rta, x)
 
     # ------------------------------------------------------------------ request / reply
-    def _run_filter(self, rt: AgentRuntime, seq: int, t: float, x, u_des, dt, payload: bytes | None, t0: float) -> dict:
+    def _run_filter(self, rt: AgentRuntime, seq: int, t: float, x, u_des, dt, payload: bytes | None, t0: float,
+                    op: str = AF.OP_FILTER) -> dict:
         """Checks seq/t, runs the filter, updates counters. Caller holds rt.lock.
         Raises ProtocolError for rejected requests."""
         now = time.monotonic()
         replay = rt.replay_or_check(seq, t, payload, now)
         if replay is not None:
+            self._record(AF.RETRY, op, rt.name, seq, t, x, u_des, dt, replay)
             return replay
+        reply = self.decide(rt, seq, x, u_des, dt)
+        rt.accept(seq, t, payload, now)
+        rt.requests += 1
+        if reply["intervening"]:
+            rt.interventions += 1
+        if reply["fallback"] is not None:
+            rt.fallbacks += 1
+        lat = (time.perf_counter() - t0) * 1e6
+        reply["latency_us"] = lat
+        rt.latencies.append(lat)
+        rt.last_reply = reply
+        self._record(AF.DECIDE, op, rt.name, seq, t, x, u_des, dt, reply)
+        return reply
+
+    def decide(self, rt: AgentRuntime, seq: int, x, u_des, dt) -> dict:
+        """The filter's decision on ``(x, u_des, dt)`` as a reply (``latency_us`` 0), the backup or
+        fail-safe when the filter raises unexpectedly; raises ``invalid_input``. Caller holds rt.lock.
+        Replay (:mod:`~rta_service.service.replay`) recomputes a recorded decision with this."""
         try:
             result = rt.rta.filter(x, u_des, dt)
             reply = P.result_to_reply(seq, result, 0.0)
@@ -161,16 +197,6 @@ class ServiceHost:
             log.exception("filter for %s raised; replying with the fail-safe", rt.name)
             rt.count_error(P.E_INTERNAL)
             reply = P.fail_safe_reply(seq, self.internal_error_u(rt, x), P.FALLBACK_INTERNAL)
-        rt.accept(seq, t, payload, now)
-        rt.requests += 1
-        if reply["intervening"]:
-            rt.interventions += 1
-        if reply["fallback"] is not None:
-            rt.fallbacks += 1
-        lat = (time.perf_counter() - t0) * 1e6
-        reply["latency_us"] = lat
-        rt.latencies.append(lat)
-        rt.last_reply = reply
         return reply
 
     def handle_filter(self, agent: str, payload: bytes, encoding: Any) -> tuple[bool, bytes, str]:
@@ -180,7 +206,7 @@ class ServiceHost:
         or None for JSON); the reply is in the same encoding. Not ok: an error payload."""
         t0 = time.perf_counter()
         enc = P.JSON
-        rt = None
+        rt = req = None
         try:
             enc = P.normalize_encoding(encoding)
             rt = self.agents.get(agent)
@@ -192,11 +218,21 @@ class ServiceHost:
             return True, P.encode_reply(reply, enc, strict_json=req.strict_json), enc
         except P.ProtocolError as exc:
             self._count_error(rt, exc.code)
+            self._record_refused(AF.OP_FILTER, agent, req, exc.code, exc.message)
             return False, P.error_payload(exc.code, exc.message, enc), enc
         except Exception as exc:  # noqa: BLE001 - never escape
             log.exception("unexpected failure serving %s", agent)
             self._count_error(rt, P.E_INTERNAL)
+            self._record_refused(AF.OP_FILTER, agent, req, P.E_INTERNAL, f"{type(exc).__name__}: {exc}")
             return False, P.error_payload(P.E_INTERNAL, f"{type(exc).__name__}: {exc}", enc), enc
+
+    def _record_refused(self, op: str, agent: str, req, code: str, message: str) -> None:
+        """A refused request's record: its fields as far as it was decoded (``req``: None before)."""
+        if req is None:
+            self._record(AF.REFUSED, op, agent, code=code, message=message)
+        else:
+            self._record(AF.REFUSED, op, agent, req.seq, req.t, getattr(req, "x", None), req.u_des, req.dt,
+                         code=code, message=message)
 
     def _count_error(self, rt: AgentRuntime | None, code: str):
         if rt is None:
@@ -237,6 +273,7 @@ class ServiceHost:
         t0 = time.perf_counter()
         rt = self.agents.get(agent)
         enc = P.JSON
+        cmd = None
         try:
             enc = P.normalize_encoding(encoding)
             if rt is None:
@@ -255,33 +292,39 @@ class ServiceHost:
                 if reason is not None:
                     if reason == P.FALLBACK_STALE:
                         rt.stale_state += 1
-                    reply = P.fail_safe_reply(cmd.seq, self.fail_safe_u(agent, x if x is not None else self.assembler.latest()), reason,
+                    xs = x if x is not None else self.assembler.latest()
+                    reply = P.fail_safe_reply(cmd.seq, self.fail_safe_u(agent, xs), reason,
                                               (time.perf_counter() - t0) * 1e6, stale=None if x is None else stale)
                     rt.requests += 1
                     rt.fallbacks += 1
                     rt.interventions += 1
+                    self._record(AF.FAIL_SAFE, AF.OP_DESIRED, agent, cmd.seq, cmd.t, xs, cmd.u_des, cmd.dt, reply)
                 else:
-                    reply = self._run_filter(rt, cmd.seq, cmd.t, x, cmd.u_des, cmd.dt, None, t0)
+                    reply = self._run_filter(rt, cmd.seq, cmd.t, x, cmd.u_des, cmd.dt, None, t0, AF.OP_DESIRED)
             self._publish_safe(agent, reply, enc, cmd.strict_json)
             return reply
         except P.ProtocolError as exc:
             self._count_error(rt, exc.code)
             self._publish_error(agent, exc.code, exc.message)
+            self._record_refused(AF.OP_DESIRED, agent, cmd, exc.code, exc.message)
             return None
-        except Exception:  # noqa: BLE001 - logged with its traceback, counted, never fatal
+        except Exception as exc:  # noqa: BLE001 - logged with its traceback, counted, never fatal
             log.exception("unexpected failure handling desired of %s", agent)
             self._count_error(rt, P.E_INTERNAL)
+            self._record_refused(AF.OP_DESIRED, agent, cmd, P.E_INTERNAL, f"{type(exc).__name__}: {exc}")
             return None
 
     def _on_stale(self, agent: str, age: float):
         """The watchdog's callback: the agent's own part is past its deadline."""
         rt = self.agents[agent]
         x = self.assembler.latest()
-        reply = P.fail_safe_reply(self._last_desired_seq.get(agent, -1), self.fail_safe_u(agent, x), P.FALLBACK_WATCHDOG,
+        seq = self._last_desired_seq.get(agent, -1)
+        reply = P.fail_safe_reply(seq, self.fail_safe_u(agent, x), P.FALLBACK_WATCHDOG,
                                   stale=self.assembler.stale_parts(self.part_deadlines))
         with rt.lock:
             rt.watchdog += 1
             rt.fallbacks += 1
+            self._record(AF.WATCHDOG, AF.OP_WATCHDOG, agent, seq, x=x, reply=reply)
         self._publish_safe(agent, reply, P.JSON)
 
     def _publish_safe(self, agent: str, reply: dict, enc: str, strict_json: bool = False):
@@ -320,6 +363,7 @@ class ServiceHost:
             "counters": {a: r.counters() for a, r in self.agents.items()},
             "service_errors": dict(self.service_errors),
             "streaming": {"armed": sorted(self.watchdog.armed()), "missing": self.assembler.missing()},
+            "audit": self.audit.status(),
         }
 
     def handle_status(self) -> tuple[bool, bytes]:
@@ -343,6 +387,7 @@ class ServiceHost:
             with rt.lock:
                 rt.reset()
                 self._last_desired_seq.pop(a, None)
+                self._record(AF.RESET, AF.OP_RESET, a)
             self.watchdog.disarm(a)
         # every part's time stamps when all are reset (also parts of agents served elsewhere)
         self.assembler.forget_times(None if not agents else names)
@@ -362,13 +407,22 @@ class ServiceHost:
             return True, P.dumps({"v": P.PROTOCOL_VERSION, "reset": done})
         except P.ProtocolError as exc:
             self.service_errors[exc.code] += 1
+            self._record(AF.REFUSED, AF.OP_RESET, ",".join(agents or ()) or "*", code=exc.code, message=exc.message)
             return False, P.error_payload(exc.code, exc.message)
         except Exception as exc:  # noqa: BLE001
             return False, P.error_payload(P.E_INTERNAL, str(exc))
 
     # ------------------------------------------------------------------ lifecycle
     def warmup(self):
-        """Compile every filter and exercise the whole request path once, then reset."""
+        """Compile every filter and exercise the whole request path once, then reset (unaudited:
+        the log starts with the filters as they are after it, i.e. reset)."""
+        audit, self.audit = self.audit, NullAudit()
+        try:
+            self._warmup()
+        finally:
+            self.audit = audit
+
+    def _warmup(self):
         x0 = np.asarray(self.scenario.initial_state(), dtype=np.float64)
         dt = float(getattr(self.scenario, "dt", 0.1) or 0.1)
         for a, rt in self.agents.items():
@@ -391,8 +445,11 @@ class ServiceHost:
     def start(self):
         """Start the watchdog and the uptime clock (the transport calls this once its
         subscriptions are in place)."""
+        self.audit.start()
         self.watchdog.start()
         self._started = time.monotonic()
 
     def stop(self):
+        """Stop the watchdog, then drain, fsync and close the audit log (nothing queued is lost)."""
         self.watchdog.stop()
+        self.audit.close()
