@@ -1,0 +1,133 @@
+"""Each setpoint decided by the RTA service over Zenoh, on the protocol's streams (docs/protocol.md).
+
+One bridge per vehicle, one agent each (``uav1`` …), several bridges sharing one
+service: each bridge publishes **its own vehicle's part** of the state on
+``rta/<svc>/<agent>/state`` (every ``LOCAL_POSITION_NED``), and each desired
+acceleration on ``rta/<svc>/<agent>/desired``; the service assembles the full
+state from every agent's latest part (so agent ``uav1``'s filter sees
+``uav2``'s and ``uav3``'s positions and keeps its separation from them) and
+publishes the decision on ``rta/<svc>/<agent>/safe``, which this waits for by
+sequence number. A decision that does not come within the deadline is
+``None``: the caller holds.
+
+At start-up it waits for the service's liveliness token, checks the status'
+layout (the agent is served, its part is the 6 entries ``[n, e, d, vn, ve, vd]``,
+3 controls, and no shared entries this bridge cannot supply) and resets the
+agent (a new bridge starts its seq and t at 0).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+
+from rta_service.service.client import FilterReply, RTAClient
+
+STATE_PART = 6  # [n, e, d, vn, ve, vd]
+CONTROL_DIM = 3  # [an, ae, ad]
+
+
+class ServiceMismatch(ValueError):
+    """The service does not serve what this bridge needs (names what and how to fix it)."""
+
+
+class NoDecision(Exception):
+    """No usable decision: ``reason`` is ``service_silent`` (none within the deadline) or ``bad_reply``."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+class ServiceDecider:
+    """Streams one vehicle's state and desired accelerations to the service and waits for each decision."""
+
+    def __init__(self, agent: str, connect: list[str], service: str = "rta", mode: str = "peer",
+                 lease_ms: int = 1000, ready_timeout: float = 30.0):
+        self.agent = agent
+        self.client = RTAClient(connect=list(connect), service=service, mode=mode, timeout=5.0, lease_ms=lease_ms)
+        try:
+            self.client.wait_ready(ready_timeout)
+            status = self.client.status(timeout=5.0)
+            self.lower, self.upper = self._check(status)
+            self.status = status
+            self.client.reset(agent, timeout=5.0)
+        except Exception:
+            self.client.close()
+            raise
+        self._t0 = time.monotonic()
+        self._cv = threading.Condition()
+        self._replies: dict[int, FilterReply] = {}
+        self._waiting: int | None = None
+        self.last_reply_at = -math.inf
+        self.client.subscribe_safe(agent, self._on_safe)
+
+    def _check(self, status: dict) -> tuple[np.ndarray, np.ndarray]:
+        agent = self.agent
+        layout = status.get("layout") or {}
+        served = status.get("agents") or []
+        if agent not in served:
+            raise ServiceMismatch(f"service {status.get('service')!r} (scenario {status.get('scenario')!r}) does not serve "
+                                  f"agent {agent!r} (it serves {', '.join(served)}): start it with the multirotor scenario "
+                                  f"and enough vehicles, or give --agent one of those")
+        parts = layout.get("parts") or {}
+        if len(parts.get(agent, ())) != STATE_PART or int(status.get("control_dim", -1)) != CONTROL_DIM:
+            raise ServiceMismatch(f"agent {agent!r}'s state part is {len(parts.get(agent, ()))} entries and the control "
+                                  f"{status.get('control_dim')}: the bridge sends [n, e, d, vn, ve, vd] and takes [an, ae, ad] "
+                                  "(the multirotor scenario)")
+        if parts.get("shared"):
+            raise ServiceMismatch(f"scenario {status.get('scenario')!r} has shared state entries, which no vehicle sends")
+        info = (layout.get("agents") or {}).get(agent) or {}
+        lo, hi = info.get("control_lower"), info.get("control_upper")
+        if lo is None or hi is None or None in lo or None in hi:
+            raise ServiceMismatch(f"agent {agent!r}'s filter states no finite control bounds: the bridge needs them "
+                                  "to check every decision")
+        return np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+
+    @property
+    def alive(self) -> bool:
+        return self.client.alive
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def publish_state(self, x: np.ndarray) -> None:
+        self.client.publish_state(self.agent, self.now(), x)
+
+    def _on_safe(self, reply: FilterReply) -> None:
+        with self._cv:
+            if reply.seq == self._waiting:
+                self._replies[reply.seq] = reply
+                self._cv.notify_all()
+            self.last_reply_at = time.monotonic()
+
+    def decide(self, u_des: np.ndarray, dt: float, wait: float) -> FilterReply:
+        """The service's decision on ``u_des``; :class:`NoDecision` if none came within ``wait`` s
+        (``service_silent``) or it is not usable (``bad_reply``: a wrong length, a non-finite entry, or
+        outside the control bounds)."""
+        with self._cv:
+            self._replies.clear()
+            seq = self.client.next_seq(self.agent)
+            self._waiting = seq
+        self.client.publish_desired(self.agent, u_des, dt, self.now(), seq=seq)
+        end = time.monotonic() + wait
+        with self._cv:
+            while seq not in self._replies:
+                left = end - time.monotonic()
+                if left <= 0:
+                    self._waiting = None
+                    raise NoDecision("service_silent", f"no decision for {self.agent} seq {seq} within {wait * 1e3:.0f} ms")
+                self._cv.wait(left)
+            self._waiting = None
+            reply = self._replies.pop(seq)
+        u = reply.u
+        tol = 1e-9
+        if u.shape != (CONTROL_DIM,) or not np.all(np.isfinite(u)) or np.any(u < self.lower - tol) or np.any(u > self.upper + tol):
+            raise NoDecision("bad_reply", f"decision {u.tolist()} is not 3 finite numbers within {self.lower.tolist()}..{self.upper.tolist()}")
+        return reply
+
+    def close(self) -> None:
+        self.client.close()

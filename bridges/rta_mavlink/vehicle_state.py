@@ -1,0 +1,100 @@
+"""The bridge's view of its vehicle, from what the autopilot sends (each value with its arrival time).
+
+* ``LOCAL_POSITION_NED``: the state ``[n, e, d, vn, ve, vd]`` the RTA service filters with;
+* ``ATTITUDE``: the yaw that converts heading-frame setpoints;
+* ``HEARTBEAT`` (of the autopilot component): system/component ids, mode, armed;
+* ``HOME_POSITION``: converts global setpoints.
+
+A value older than its timeout is *stale*: :meth:`VehicleState.fresh_state` and
+:meth:`~VehicleState.fresh_yaw` return None then, and the bridge holds. Times
+are this process's monotonic clock (the vehicle's boot time is not trusted to
+be monotonic across reboots).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from rta_mavlink.mavlink_io import mavlink
+from rta_mavlink.setpoints import Home
+
+ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    sysid: int
+    compid: int
+    base_mode: int
+    custom_mode: int
+    system_status: int
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & ARMED_FLAG)
+
+
+class VehicleState:
+    """Latest state, yaw, heartbeat and home of one vehicle; updated by the autopilot-side reader thread."""
+
+    def __init__(self, state_timeout: float = 0.2, attitude_timeout: float = 0.5):
+        self.state_timeout = float(state_timeout)
+        self.attitude_timeout = float(attitude_timeout)
+        self._lock = threading.Lock()
+        self._x: np.ndarray | None = None
+        self._x_at = -math.inf
+        self._yaw: float | None = None
+        self._yaw_at = -math.inf
+        self.heartbeat: Heartbeat | None = None
+        self.home: Home | None = None
+        self.updates = 0
+
+    def observe(self, msg) -> bool:
+        """Take what ``msg`` says about the vehicle; True when it was a new ``LOCAL_POSITION_NED``."""
+        kind = msg.get_type()
+        now = time.monotonic()
+        if kind == "LOCAL_POSITION_NED":
+            x = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz], dtype=np.float64)
+            if not np.all(np.isfinite(x)):
+                return False  # a non-finite state is no state: it ages until a good one arrives
+            with self._lock:
+                self._x, self._x_at = x, now
+                self.updates += 1
+            return True
+        if kind == "ATTITUDE":
+            if math.isfinite(msg.yaw):
+                with self._lock:
+                    self._yaw, self._yaw_at = float(msg.yaw), now
+        elif kind == "HEARTBEAT":
+            if msg.type != mavlink.MAV_TYPE_GCS and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                self.heartbeat = Heartbeat(msg.get_srcSystem(), msg.get_srcComponent(), msg.base_mode,
+                                           msg.custom_mode, msg.system_status)
+        elif kind == "HOME_POSITION":
+            vals = (msg.latitude, msg.longitude, msg.altitude, msg.x, msg.y, msg.z)
+            if all(math.isfinite(v) for v in vals):
+                self.home = Home(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3,
+                                 (float(msg.x), float(msg.y), float(msg.z)))
+        return False
+
+    def latest(self) -> tuple[np.ndarray | None, float]:
+        """The last state and its age in s (inf when none)."""
+        with self._lock:
+            return self._x, time.monotonic() - self._x_at
+
+    def fresh_state(self) -> np.ndarray | None:
+        x, age = self.latest()
+        return x if age <= self.state_timeout else None
+
+    def fresh_yaw(self) -> float | None:
+        with self._lock:
+            return self._yaw if time.monotonic() - self._yaw_at <= self.attitude_timeout else None
+
+    def target(self) -> tuple[int, int]:
+        """The autopilot's (system, component), from its heartbeat (1, 1 before one arrived)."""
+        hb = self.heartbeat
+        return (hb.sysid, hb.compid) if hb is not None else (1, 1)
