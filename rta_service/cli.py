@@ -20,6 +20,8 @@ _COMMAND_MODULES = [
     "rta_service.fmu.cli",
     "rta_service.cosim.cli",
     "rta_service.demo",
+    "rta_mavlink.vehicle_cli",
+    "rta_mavlink.bridge_cli",
 ]
 
 
