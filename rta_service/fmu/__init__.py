@@ -43,7 +43,10 @@ from .errors import (
     FMUNonFiniteError,
     FMUNotFoundError,
     FMUPlatformError,
+    FMUStepSizeError,
+    FMUStepSizeWarning,
     FMUVariableError,
+    FMUVersionUnavailableError,
 )
 from .propagator import FMUPlant, FMUPropagator, FMUSnapshot
 
@@ -80,4 +83,7 @@ __all__ = [
     "FMUCallError",
     "FMUNonFiniteError",
     "FMUBuildError",
+    "FMUVersionUnavailableError",
+    "FMUStepSizeError",
+    "FMUStepSizeWarning",
 ]

@@ -50,7 +50,7 @@ import xml.etree.ElementTree as ET
 import zipfile
 from dataclasses import dataclass
 
-from .errors import FMUBuildError
+from .errors import FMUBuildError, FMUVersionUnavailableError
 
 __all__ = ["build_fmu", "build_ffi_library", "source_dir", "default_cache_dir", "available_models"]
 
@@ -110,9 +110,36 @@ def _candidate_source_roots() -> list[pathlib.Path]:
     return roots
 
 
+LAYOUT = ("a model folder holds the C sources (*.c, *.h) and modelDescription.xml (FMI 2.0: its "
+          "<SourceFiles> lists the C files to compile, all *.c without one) and/or modelDescription3.xml (FMI 3.0, "
+          "with an optional buildDescription.xml listing the C files)")
+
+
+def _is_path(model: str) -> bool:
+    return os.sep in model or "/" in model or model.startswith(".")
+
+
 def source_dir(model: str = "cwh", fmi_version: str = "2.0") -> pathlib.Path:
-    """The folder holding the C sources and the FMI ``fmi_version`` model description of ``model``."""
+    """The folder holding the C sources and the FMI ``fmi_version`` model description of ``model``.
+
+    ``model`` is a folder name under ``fmu/`` (``"cwh"``), or a path to a model
+    folder anywhere (anything with a ``/``, or starting with ``.``) laid out as
+    :data:`LAYOUT` says.
+    """
     fl = _flavour(fmi_version)
+    if _is_path(model):
+        d = pathlib.Path(model).expanduser()
+        if not d.is_dir():
+            raise FMUBuildError(f"FMU model folder {d} not found ({'a file, not a folder' if d.exists() else 'no such folder'}); "
+                                f"{LAYOUT}")
+        if (d / fl.md_name).is_file():
+            return d
+        have = [f.version for f in _FLAVOURS.values() if (d / f.md_name).is_file()]
+        if have:
+            raise FMUVersionUnavailableError(d.name, fl.version, fl.md_name, d, have)
+        present = sorted(p.name for p in d.iterdir())[:12]
+        raise FMUBuildError(f"{d} is not an FMU model folder: no {fl.md_name} (it holds: "
+                            f"{', '.join(present) or 'nothing'}); {LAYOUT}")
     tried = []
     other = None
     for root in _candidate_source_roots():
@@ -124,11 +151,9 @@ def source_dir(model: str = "cwh", fmi_version: str = "2.0") -> pathlib.Path:
             other = d
     if other is not None:
         have = [f.version for f in _FLAVOURS.values() if (other / f.md_name).is_file()]
-        raise FMUBuildError(
-            f"FMU model {model!r} has no FMI {fl.version} build ({fl.md_name} missing in {other}); "
-            f"it can be built for FMI {', '.join(have)}: pass fmi_version={have[0]!r}"
-        )
-    raise FMUBuildError(f"sources of FMU model {model!r} not found; looked in: {', '.join(tried)}")
+        raise FMUVersionUnavailableError(model, fl.version, fl.md_name, other, have)
+    raise FMUBuildError(f"sources of FMU model {model!r} not found; looked in: {', '.join(tried)} "
+                        f"(or give the path of a model folder: {LAYOUT})")
 
 
 def available_models(fmi_version: str = "2.0") -> list[str]:
@@ -250,7 +275,9 @@ def build_fmu(out_dir: str | os.PathLike | None = None, *, fmi_version: str = "2
         out_dir: where the archive goes (default: :func:`default_cache_dir`).
         fmi_version: ``"2.0"`` (every model) or ``"3.0"`` (models with a
             ``modelDescription3.xml``: ``cwh``).
-        model: the folder name under ``fmu/`` (``"cwh"``, ``"msd"``).
+        model: the folder name under ``fmu/`` (``"cwh"``, ``"msd"``), or the
+            path of a model folder elsewhere (see :func:`source_dir`); the
+            archive is named after the folder.
         force: rebuild even when the cached archive is up to date.
 
     Returns:
@@ -263,6 +290,7 @@ def build_fmu(out_dir: str | os.PathLike | None = None, *, fmi_version: str = "2
     """
     fl = _flavour(fmi_version)
     src = source_dir(model, fl.version)
+    model = src.name  # a model given by its path is named by its folder
     out = pathlib.Path(out_dir) if out_dir is not None else default_cache_dir()
     out.mkdir(parents=True, exist_ok=True)
     target = out / f"{model}{fl.archive_suffix}.fmu"

@@ -74,3 +74,20 @@ class FMUStepSizeError(FMUError, ValueError):
 class FMUStepSizeWarning(UserWarning):
     """A ``doStep`` size the FMU may not take as asked (smaller than its DefaultExperiment stepSize, or
     a refused size under ``step_check="warn"``)."""
+
+
+class FMUVersionUnavailableError(FMUBuildError):
+    """A model folder without a model description for the FMI version asked for.
+
+    ``str()`` names the Python keyword (``fmi_version='2.0'``); the command
+    line prints :meth:`cli_message`, which names the flag (``--fmi-version 2.0``).
+    """
+
+    def __init__(self, model: str, wanted: str, md_name: str, folder, have: list):
+        self.model, self.wanted, self.folder, self.have = model, wanted, folder, list(have)
+        self._base = (f"FMU model {model!r} has no FMI {wanted} build ({md_name} missing in {folder}); "
+                      f"it can be built for FMI {', '.join(have)}")
+        super().__init__(self._base + f": pass fmi_version={have[0]!r}")
+
+    def cli_message(self) -> str:
+        return self._base + f": pass --fmi-version {self.have[0]}"

@@ -15,7 +15,8 @@ checked against what the model description says, once per step size:
 - **canHandleVariableCommunicationStepSize="false"**: every ``doStep`` has
   the size of the first one (refused / warned otherwise).
 - **only a DefaultExperiment ``stepSize``** (a recommendation, which many
-  fixed-step FMUs use to say their step): a smaller ``doStep`` warns
+  fixed-step FMUs use to say their step): a ``doStep`` that is not a whole
+  multiple of it (a smaller one included) warns
   (:class:`FMUStepSizeWarning`, once per size). ``internal_step=<stepSize>``
   makes it a refusal; ``internal_step=None`` declares that the FMU has no
   fixed step and silences it.
@@ -41,6 +42,12 @@ def _float(text) -> float | None:
     except (TypeError, ValueError):
         return None
     return v if math.isfinite(v) and v > 0 else None
+
+
+def _multiple(h: float, base: float) -> bool:
+    """Whether ``h`` is ``k * base`` for a whole ``k >= 1`` (relative tolerance 1e-9)."""
+    k = h / base
+    return k >= 1 - _REL and abs(k - round(k)) <= _REL * max(1.0, k)
 
 
 @dataclass
@@ -85,9 +92,8 @@ class StepRule:
         if self.policy == "off":
             return
         if self.fixed is not None:
-            k = h / self.fixed
-            if k < 1 - _REL or abs(k - round(k)) > _REL * max(1.0, k):
-                what = "smaller than" if k < 1 else "not a whole multiple of"
+            if not _multiple(h, self.fixed):
+                what = "smaller than" if h < self.fixed else "not a whole multiple of"
                 self._complain(
                     f"{self.label}: a doStep of {h!r} s is {what} the FMU's fixed internal step {self.fixed!r} s "
                     f"({self.fixed_source}): the FMU would not advance by {h!r} s on every call. Use a step "
@@ -101,9 +107,10 @@ class StepRule:
                     f"{self.label}: the FMU cannot vary its communication step "
                     f"(canHandleVariableCommunicationStepSize=\"false\"): a doStep of {h!r} s after "
                     f"{self.first!r} s. Use one step size per FMU instance")
-        if self.fixed is None and self.default is not None and h < self.default * (1 - _REL):
+        if self.fixed is None and self.default is not None and not _multiple(h, self.default):
+            what = "smaller than" if h < self.default else "not a whole multiple of"
             warnings.warn(
-                f"{self.label}: a doStep of {h!r} s is smaller than the FMU's DefaultExperiment stepSize "
-                f"{self.default!r} s. If the FMU integrates with that fixed step it will not advance on every "
-                f"call: pass internal_step={self.default!r} to refuse such steps, or internal_step=None if the "
-                "FMU has no fixed internal step", FMUStepSizeWarning, stacklevel=4)
+                f"{self.label}: a doStep of {h!r} s is {what} the FMU's DefaultExperiment stepSize "
+                f"{self.default!r} s. If the FMU integrates with that fixed step it will not advance by {h!r} s "
+                f"on every call: pass internal_step={self.default!r} to refuse such steps, or internal_step=None "
+                "if the FMU has no fixed internal step", FMUStepSizeWarning, stacklevel=4)
