@@ -580,7 +580,7 @@ def test_fmi3_cli_build_and_clear_build_errors(tmp_path, capsys):
     assert capsys.readouterr().out.strip() == str(tmp_path / "cwh-fmi3.fmu")
     assert main(["fmu", "build", "--out", str(tmp_path), "--model", "msd", "--fmi-version", "3.0"]) == 2
     err = capsys.readouterr().err
-    assert "FMUBuildError" in err and "modelDescription3.xml" in err and "--fmi-version 2.0" in err and "fmi_version=" not in err
+    assert "FMUVersionUnavailableError" in err and "modelDescription3.xml" in err and "--fmi-version 2.0" in err and "fmi_version=" not in err
     with pytest.raises(FMUBuildError, match="choose one of 2.0, 3.0"):
         build_fmu(tmp_path, fmi_version="1.0")
 
