@@ -215,7 +215,8 @@ class Link:
 
     def send_message(self, msg, sysid: int, compid: int, seq: int) -> bool:
         """Write a message the bridge made, with the given header fields (signed on a signing link)."""
-        return self.write_frame(msg.id, seq, sysid, compid, encode_payload(msg), msg.crc_extra)
+        cls = type(msg)  # the class's id: STATUSTEXT has a field named ``id`` of its own
+        return self.write_frame(cls.id, seq, sysid, compid, encode_payload(msg), cls.crc_extra)
 
     def write_frame(self, msg_id: int, seq: int, sysid: int, compid: int, payload: bytes, crc_extra: int) -> bool:
         with self._write_lock:  # the signer's timestamp and the socket: one frame at a time
