@@ -21,7 +21,7 @@ Durability: on SIGTERM :meth:`close` drains the queue, writes, ``fsync``s and cl
 the records not yet written are lost: those decided since the writer's last drain (fewer than
 ``flush_records``, and at most ``flush_ms`` of traffic, while the writer keeps up) plus the block
 it was encoding. Each write reaches the OS at once, so a killed *process* loses nothing written;
-a lost *machine* loses what the OS had not written back (fsync runs at rotation and close only).
+a lost *machine* loses what the OS had not written back (fsync runs at close only).
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ Record = tuple
 def _is_regular(path: str) -> bool:
     try:
         return stat.S_ISREG(os.stat(path).st_mode)
-    except FileNotFoundError:
+    except OSError:  # absent, or not reachable (a parent that is not a directory): opening it will say why
         return False
 
 
@@ -256,18 +256,21 @@ class AuditLog:
         return True
 
     def _rotate(self) -> None:
-        self._close_file()
+        # no fsync here: it can block the writer for 100 ms on a busy disk, and records pile up behind
+        # it (what a SIGKILL would then lose); each write is already in the OS, close() fsyncs the last file
+        self._close_file(sync=False)
         self._shift()
         self._file_index += 1
         self._open()
 
     def _shift(self) -> None:
-        """path -> path.1 -> path.2 ...; the oldest beyond ``keep`` files is removed."""
+        """path -> path.1 -> path.2 ...; the file beyond ``keep`` is replaced (``os.replace``: a kill
+        in the middle leaves every file that was not due to go, under one name or the next)."""
         keep = int(self.settings.keep)
         try:
-            oldest = rotated_name(self.path, keep - 1)  # keep == 1: the current file itself
-            if os.path.exists(oldest):
-                os.remove(oldest)
+            if keep == 1:
+                os.remove(self.path)
+                return
             for i in range(keep - 2, -1, -1):
                 src = rotated_name(self.path, i)
                 if os.path.exists(src):
