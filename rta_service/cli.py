@@ -17,6 +17,7 @@ _COMMAND_MODULES = [
     "rta_service.example",
     "rta_service.sim.cli",
     "rta_service.service.cli",
+    "rta_service.service.health",
     "rta_service.fmu.cli",
     "rta_service.cosim.cli",
     "rta_service.demo",
