@@ -5,6 +5,11 @@ Python values) to values or raises :class:`ProtocolError` with a stable error
 code. The service (``host.py``) and the client (``rta_service.service.client``)
 share these functions, so both sides agree on the format by construction.
 See ``docs/protocol.md`` for the normative description.
+
+Why one file over 500 lines: it is the wire format, read beside docs/protocol.md by whoever writes
+a client; the codecs, the field checks and the messages change together (a number the JSON reader
+marks is refused by the field checks, a reply built here is encoded here), and splitting them
+would put one rule in two places.
 """
 
 from __future__ import annotations
@@ -94,6 +99,11 @@ FALLBACK_STALE = "stale_state"  # streaming: a state part other than the agent's
 
 REPLY_FIELDS = ("v", "seq", "u", "intervening", "active", "values", "status", "fallback", "latency_us")
 NONFINITE_FIELD = "nonfinite"  # strict-JSON replies: the fields whose non-finite value was written as null
+# A reply's optional "trajectory" field, present only when the filter's backup trajectory did not come from
+# its configured propagator for this decision: an external simulator (an FMU) failed mid-rollout and the
+# filter's JAX model stood in. Without it such a decision looked exactly like one the FMU's trajectory made.
+TRAJECTORY_FIELD = "trajectory"
+TRAJECTORY_MODEL_FALLBACK = "model_fallback"
 
 
 MESSAGE_MAX = 512  # characters: the most an error reply's "message" holds (the rest is cut, and says so)
@@ -469,7 +479,8 @@ def result_to_reply(seq: int, result: Any, latency_us: float) -> dict:
     i.e. the filter moved it (``‖u − u_des‖ > ε``) **or** its own decision was not used (``fallback``
     set, or ``status`` not ``"ok"``), even when the replacement happens to equal ``u_des``.
     ``active``: the rows the filter reports binding for its own decision, whatever ``intervening``
-    is; empty when a fallback replaced that decision."""
+    is; empty when a fallback replaced that decision. ``trajectory`` (optional): ``"model_fallback"``
+    when the filter's external propagator failed and its JAX model made this decision's trajectory."""
     if type(result) is FilterResult:  # the library's own result: wire types, and these definitions already
         u, active, values = result.u.tolist(), list(result.active), result.values
         intervening, status, fallback = result.intervening, result.status, result.fallback
@@ -483,7 +494,7 @@ def result_to_reply(seq: int, result: Any, latency_us: float) -> dict:
             intervening = True
             if fallback is not None:
                 active = []
-    return {
+    reply = {
         "v": PROTOCOL_VERSION,
         "seq": int(seq),
         "u": u,
@@ -494,6 +505,9 @@ def result_to_reply(seq: int, result: Any, latency_us: float) -> dict:
         "fallback": fallback,
         "latency_us": float(latency_us),
     }
+    if getattr(result, "trajectory", None) == TRAJECTORY_MODEL_FALLBACK:
+        reply[TRAJECTORY_FIELD] = TRAJECTORY_MODEL_FALLBACK
+    return reply
 
 
 def fail_safe_reply(seq: int, u, reason: str, latency_us: float = 0.0, stale: list[str] | None = None) -> dict:
