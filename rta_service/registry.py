@@ -225,3 +225,10 @@ for _dim in (1, 2, 3):
     register_scenario(f"integrator-{_dim}d", "rta_service.zoo.integrators:integrator", fixed={"dim": _dim},
                       description=f"the {_dim}-D double integrator between walls")
 del _dim
+# plain-data options (a TOML [scenario] options table, a fence downloaded from a vehicle): docs/zoo.md
+_MULTIROTOR = dict.fromkeys(("n_vehicles", "dt", "accel_horizontal", "accel_vertical", "k_v", "brake_fraction", "alpha",
+                             "margin", "cruise_speed", "steps", "fence_box", "fence_polygon", "alt_min", "alt_max",
+                             "keep_outs", "speed_max", "separation", "x0", "targets"))
+register_scenario("multirotor", "rta_service.zoo.multirotor:make", parameters=_MULTIROTOR,
+                  description="N multirotors in NED: geofence, altitude band, keep-out cylinders, speed limit, "
+                              "separation (explicit ASIF)")
