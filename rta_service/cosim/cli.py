@@ -11,6 +11,13 @@ then roll their backup trajectories out on the FMU).
 ``demo`` (:mod:`rta_service.demo`) is ``cosim`` on embedded defaults: the
 5-deputy inspection, 5 FMU plants, the service started in peer mode.
 
+``--fmu PATH`` may be any FMI 2.0/3.0 co-simulation FMU that implements the
+scenario's plant: ``--fmu-map FILE.toml`` or ``--fmu-state``/``--fmu-inputs``/
+``--fmu-param`` map its variables onto the scenario's state and inputs
+(without them: the CWH names for the bundled FMU, else what the FMU's
+``ModelStructure`` lists; :mod:`rta_service.cosim.mapping`). The mapping
+and the FMU are checked before any service starts or progress bar shows.
+
 Exit status: 0 success; 1 a constraint was violated; 2 an error (service,
 FMU, failed requests); 130 interrupted. The service subprocess is always
 stopped.
@@ -41,7 +48,11 @@ class CosimOptions:
     filter_kind: str = DEFAULT_FILTER_KIND
     fmu: Path | None = None  # default: the bundled CWH FMU, built if needed
     steps: int | None = None
-    mass: float = 12.0
+    mass: float | None = None  # the CWH FMU's m (default 12); refused with a user mapping
+    fmu_state: tuple[str, ...] | None = None  # the FMU's state variables (default: see cosim.mapping)
+    fmu_inputs: tuple[str, ...] | None = None
+    fmu_parameters: dict | None = None  # --fmu-param NAME=VALUE
+    fmu_map: Path | None = None  # a TOML file with an [fmu] table
     connect: list[str] | None = None  # a service already answering there
     listen: str | None = None  # the started service's endpoint (default: a free loopback port)
     service_name: str = "rta"
@@ -52,6 +63,7 @@ class CosimOptions:
 
 def options_from_args(args, **fixed) -> CosimOptions:
     """The options of a parsed ``cosim``/``demo`` command line (``fixed`` overrides; raises ConfigError)."""
+    from .mapping import names, parameter_flags
     from .service import endpoint
 
     listen = flags.endpoints("--listen", args.listen)
@@ -60,7 +72,11 @@ def options_from_args(args, **fixed) -> CosimOptions:
     listen = listen[0] if listen else (endpoint(args.port) if args.port else None)
     values = dict(scenario=getattr(args, "scenario", None), out=Path(args.out),
                   filter_kind=getattr(args, "filter_kind", DEFAULT_FILTER_KIND),
-                  fmu=Path(args.fmu) if args.fmu else None, steps=args.steps, mass=float(args.mass),
+                  fmu=Path(args.fmu) if args.fmu else None, steps=args.steps,
+                  mass=None if args.mass is None else float(args.mass),
+                  fmu_state=names("--fmu-state", args.fmu_state), fmu_inputs=names("--fmu-inputs", args.fmu_inputs),
+                  fmu_parameters=parameter_flags(args.fmu_param) or None,
+                  fmu_map=Path(args.fmu_map) if args.fmu_map else None,
                   connect=flags.endpoints("--connect", args.connect), listen=listen,
                   service_name=flags.service_name("--service-name", args.service_name),
                   no_progress=bool(args.no_progress), local=bool(getattr(args, "local", False)))
@@ -123,6 +139,7 @@ def main(args: CosimOptions) -> int:
     from rta_service.fmu import FMUError, build_fmu
     from rta_service.zoo import get_scenario
 
+    from .mapping import DEFAULT_MASS, choose
     from .plant import FMUScenarioPlant
     from .runner import Monitor, run_local, run_service, write_outputs
     from .service import ServiceError, connect_or_start
@@ -136,19 +153,32 @@ def main(args: CosimOptions) -> int:
     try:
         if args.steps is not None and args.steps < 1:  # before any work (the FMU build, the service)
             raise ValueError(f"--steps must be >= 1, got {args.steps}")
+        mapping = choose(args.fmu, state=args.fmu_state, inputs=args.fmu_inputs, parameters=args.fmu_parameters,
+                         map_file=args.fmu_map, mass=args.mass)  # a bad mapping: before the FMU build
+        mass = DEFAULT_MASS if args.mass is None else float(args.mass)
         fmu = args.fmu or build_fmu()
         sc = get_scenario(args.scenario)
         steps = sc.steps if args.steps is None else int(args.steps)
         kind = args.filter_kind
-        params = {"m": float(args.mass), "n": 0.001027}
+        params = dict(mapping.parameters)
         desc = f"{'demo' if demo else 'cosim'} {sc.name}"
         if args.local:
-            with tqdm(total=steps, desc=desc + " (local)", unit="step", disable=args.no_progress) as bar:
-                res = run_local(sc, kind, fmu=fmu, plant_mass=float(args.mass), steps=steps, progress=bar.update,
-                                progress_every=20)
+            bars = []
+
+            def local_progress(n):  # the bar appears with the first progress, once everything is set up
+                if not bars:
+                    bars.append(tqdm(total=steps, desc=desc + " (local)", unit="step", disable=args.no_progress))
+                bars[0].update(n)
+
+            try:
+                res = run_local(sc, kind, fmu=fmu, plant_mass=mass, steps=steps, progress=local_progress,
+                                progress_every=20, mapping=mapping)
+            finally:
+                for bar in bars:
+                    bar.close()
             extra = {"wall_s": None}
         else:
-            plant = FMUScenarioPlant(sc, fmu, parameters=params)
+            plant = FMUScenarioPlant(sc, fmu, mapping=mapping)
             t0 = time.perf_counter()
             monitor = Monitor(sc, kind)
             client, sp = connect_or_start(sc.name, args.connect, name=args.service_name, filter_kind=kind,
@@ -168,6 +198,8 @@ def main(args: CosimOptions) -> int:
                                  "startup_s": startup_s, "name": args.service_name}}
         extra["fmu"] = str(fmu)
         extra["fmu_parameters"] = params
+        if plant is not None:  # (run_local reports its own)
+            extra["fmu_mapping"] = {**mapping.describe(), "state": plant.state_names, "inputs": plant.input_names}
         wall = time.perf_counter() - wall0
         extra["wall_s"] = wall
         summary = write_outputs(res, out, extra)
@@ -197,9 +229,24 @@ def main(args: CosimOptions) -> int:
 def add_run_flags(p, out_default: str, steps_help: str) -> None:
     """The flags ``cosim`` and ``demo`` share."""
     p.add_argument("--out", default=out_default, help=f"output folder (default {out_default})")
-    p.add_argument("--fmu", default=None, help="plant FMU (default: the bundled CWH FMU, built if needed)")
+    p.add_argument("--fmu", default=None,
+                   help="plant FMU, FMI 2.0 or 3.0 co-simulation (default: the bundled CWH FMU, built if needed); "
+                        "any FMU implementing the scenario's plant, its variables mapped with --fmu-map or "
+                        "--fmu-state/--fmu-inputs/--fmu-param (without them: the CWH names, else the FMU's own "
+                        "ModelStructure)")
+    p.add_argument("--fmu-map", dest="fmu_map", default=None, metavar="FILE.toml",
+                   help="a TOML file with an [fmu] table: state = [names in the scenario's state order], "
+                        "inputs = [names], [fmu.parameters] NAME = VALUE")
+    p.add_argument("--fmu-state", dest="fmu_state", default=None, metavar="NAMES",
+                   help="the FMU variables that are an agent's state, in the scenario's order (comma-separated; "
+                        "an FMI 3 array counts with its elements)")
+    p.add_argument("--fmu-inputs", dest="fmu_inputs", default=None, metavar="NAMES",
+                   help="the FMU variables that are an agent's controls (comma-separated)")
+    p.add_argument("--fmu-param", dest="fmu_param", action="append", default=None, metavar="NAME=VALUE",
+                   help="an FMU parameter (repeatable; VALUE a number or a JSON list for an array)")
     p.add_argument("--steps", type=int, default=None, help=steps_help)
-    p.add_argument("--mass", type=float, default=12.0, help="the plant FMU's mass m [kg] (default 12, the model's)")
+    p.add_argument("--mass", type=float, default=None,
+                   help="the bundled CWH FMU's mass m [kg] (default 12, the model's); not with a user mapping")
     flags.add_zenoh(p, listen_help="listen endpoint of the started service (default: a free tcp/127.0.0.1 port)",
                     connect_help="use a service already answering here (default: start one)")
     p.add_argument("--port", type=int, default=None, help="shorthand for --listen tcp/127.0.0.1:PORT")
@@ -212,7 +259,8 @@ def add_commands(subparsers) -> None:
         "cosim", help="co-simulation: FMU plant, decisions over the RTA service",
         description="The plant FMU is the truth model; primary and plant run here; every filter decision goes "
                     "through the Zenoh RTA service (started as a subprocess unless one answers at --connect).")
-    flags.add_scenario(p, tag=FMU_TAG, default=DEFAULT_SCENARIO, help_extra=" whose plant is the bundled CWH FMU")
+    flags.add_scenario(p, tag=FMU_TAG, default=DEFAULT_SCENARIO,
+                       help_extra=" whose plant is the bundled CWH FMU, or a user FMU mapped onto its state and inputs")
     add_run_flags(p, "rta-cosim-out", "number of steps (default: the scenario's)")
     flags.add_filter_kind(p, help_extra="; the started service's --filter-kind")
     p.add_argument("--local", action="store_true",

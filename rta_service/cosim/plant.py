@@ -24,17 +24,27 @@ class FMUScenarioPlant:
         scenario: a zoo scenario (``agents``, ``agent_slices``, ``shared_slice``,
             ``plant_step``, ``initial_state``).
         fmu: the ``.fmu`` path (default: the bundled CWH FMU, built if needed).
-        state, inputs: variable names (default: the CWH FMU's).
+        state, inputs: variable names (default: the CWH FMU's; ``None``:
+            discovered from the FMU's model description).
         parameters: FMU parameters for every instance (default ``m=12``,
             ``n=0.001027`` for the CWH FMU).
         mode: ``FMUPropagator`` mode.
+        mapping: a :class:`~rta_service.cosim.mapping.FMUMapping` (its state,
+            inputs and parameters replace the three arguments above).
+
+    The FMU's state must have as many components as an agent's slice of the
+    scenario state, in the scenario's order, and as many inputs as the
+    scenario has controls per agent; otherwise :class:`FMUError` (naming both).
     """
 
-    def __init__(self, scenario, fmu=None, *, state=None, inputs=None, parameters=None, mode: str = "auto"):
+    def __init__(self, scenario, fmu=None, *, state=tuple(CWH_STATE), inputs=tuple(CWH_INPUTS), parameters=None,
+                 mode: str = "auto", mapping=None):
         self.scenario = scenario
         self.path = build_fmu() if fmu is None else fmu
-        state = list(CWH_STATE if state is None else state)
-        inputs = list(CWH_INPUTS if inputs is None else inputs)
+        if mapping is not None:
+            state, inputs, parameters = mapping.state, mapping.inputs, dict(mapping.parameters)
+        state = None if state is None else list(state)
+        inputs = None if inputs is None else list(inputs)
         if parameters is None:
             parameters = {"m": 12.0, "n": 0.001027} if state == CWH_STATE else {}
         self.parameters = dict(parameters)
@@ -42,23 +52,28 @@ class FMUScenarioPlant:
         self.n = x0.size
         self.agents = list(scenario.agents)
         self.slices = [scenario.agent_slices[a] for a in self.agents]
-        for a, s in zip(self.agents, self.slices):
-            k = len(range(*s.indices(self.n)))
-            if k != len(state):
-                raise FMUError(f"agent {a!r} has {k} states in scenario {scenario.name!r}, the FMU state has "
-                               f"{len(state)} ({', '.join(state)})")
-        if int(scenario.control_dim) != len(inputs):
-            raise FMUError(f"scenario {scenario.name!r} has {scenario.control_dim} controls per agent, the FMU "
-                           f"inputs are {len(inputs)} ({', '.join(inputs)})")
         self.shared = scenario.shared_slice
         self.plants: list[FMUPlant] = []
         try:
             for a, s in zip(self.agents, self.slices):
-                self.plants.append(FMUPlant(self.path, state=state, inputs=inputs, parameters=self.parameters,
-                                            mode=mode, x0=x0[s], instance_name=a))
+                k = len(range(*s.indices(self.n)))
+                plant = FMUPlant(self.path, state=state, inputs=inputs, parameters=self.parameters, mode=mode,
+                                 x0=None, instance_name=a)
+                self.plants.append(plant)
+                if plant.n != k:
+                    raise FMUError(f"agent {a!r} has {k} states in scenario {scenario.name!r}, the FMU state has "
+                                   f"{plant.n} ({', '.join(plant.state_names)}); map the FMU's variables onto the "
+                                   "scenario's state (cosim: --fmu-state / --fmu-map)")
+                if int(scenario.control_dim) != plant.m:
+                    raise FMUError(f"scenario {scenario.name!r} has {scenario.control_dim} controls per agent, the FMU "
+                                   f"inputs are {plant.m} ({', '.join(plant.input_names)}); map the FMU's variables "
+                                   "onto the scenario's inputs (cosim: --fmu-inputs / --fmu-map)")
+                plant.reset(x0[s])
         except BaseException:
             self.close()
             raise
+        self.state_names = self.plants[0].state_names if self.plants else []
+        self.input_names = self.plants[0].input_names if self.plants else []
         self.x = x0.copy()
         self.t = 0.0
         self.prediction_error: list[np.ndarray] = []  # per step: |truth − model| (n,)

@@ -123,19 +123,23 @@ def _result(scenario, names, kind, mode, xs, us, ud, iv, h, phi, st, compile_s, 
 # ------------------------------------------------------------------ local
 def run_local(scenario, kind: str = "implicit_asif", *, fmu=None, plant_mass: float = 12.0, propagator_mass: float | None = None,
               steps: int | None = None, progress: Callable[[int], None] | None = None, progress_every: int = 100,
-              propagator_hook: Callable | None = None, mismatch: bool = True, **filter_opts):
+              propagator_hook: Callable | None = None, mismatch: bool = True, mapping=None, **filter_opts):
     """One filter per agent in this process; the plant is an FMU; implicit kinds use FMU trajectories.
 
     ``plant_mass``: the FMU's mass (the truth); ``propagator_mass``: the mass of
     the FMU the filters roll out on (default: the plant's; the filters' JAX
-    model keeps the scenario's). ``propagator_hook(prop)`` may wrap or modify
+    model keeps the scenario's). ``mapping``: the FMU's variables for the
+    scenario's state and inputs (:class:`~rta_service.cosim.mapping.FMUMapping`;
+    default the bundled CWH FMU's, with ``plant_mass`` / ``propagator_mass``;
+    a user mapping's parameters go to the plant and the propagator alike). ``propagator_hook(prop)`` may wrap or modify
     each agent's FMU propagator (fault injection). The summary ``extra`` holds
     ``trajectory`` (counts per source), ``model_mismatch`` and ``fmu``.
     """
     import jax
 
-    from rta_service.fmu import CWH_INPUTS, CWH_STATE, FMUPropagator, build_fmu
+    from rta_service.fmu import FMUPropagator, build_fmu
 
+    from .mapping import CWH_N, cwh_mapping
     from .plant import FMUScenarioPlant
 
     path = build_fmu() if fmu is None else fmu
@@ -145,18 +149,20 @@ def run_local(scenario, kind: str = "implicit_asif", *, fmu=None, plant_mass: fl
     N, m = len(agents), scenario.control_dim
     implicit = kind.startswith("implicit")
     pm = plant_mass if propagator_mass is None else propagator_mass
+    mp = cwh_mapping(plant_mass) if mapping is None else mapping
+    prop_params = {"m": pm, "n": CWH_N} if mp.is_cwh else dict(mp.parameters)
     props, recs, filters = [], [], []
-    plant = FMUScenarioPlant(scenario, path, parameters={"m": plant_mass, "n": 0.001027})
+    plant = FMUScenarioPlant(scenario, path, mapping=mp)
     try:
         for a in agents:
             opts = dict(filter_opts)
             if implicit:
-                if scenario.state_dim != len(CWH_STATE):
-                    raise ValueError("FMU trajectories need a single-agent scenario whose state is the FMU state "
-                                     f"({scenario.name!r} has {scenario.state_dim} states)")
-                prop = FMUPropagator(path, state=CWH_STATE, inputs=CWH_INPUTS, parameters={"m": pm, "n": 0.001027},
+                prop = FMUPropagator(path, state=mp.state, inputs=mp.inputs, parameters=prop_params,
                                      instance_name=f"{a}-propagator")
                 props.append(prop)
+                if scenario.state_dim != prop.n:
+                    raise ValueError("FMU trajectories need a single-agent scenario whose state is the FMU state "
+                                     f"({scenario.name!r} has {scenario.state_dim} states, the FMU {prop.n})")
                 inner = propagator_hook(prop) if propagator_hook else prop
                 rec = RecordingPropagator(inner)
                 recs.append(rec)
@@ -214,12 +220,16 @@ def run_local(scenario, kind: str = "implicit_asif", *, fmu=None, plant_mass: fl
         if progress and steps % progress_every:
             progress(steps % progress_every)
         h, phi = Monitor(scenario, filt=filters[0])(xs)
-        mm = {"plant_mass": plant_mass, "propagator_mass": pm if implicit else None,
-              "model_mass": 12.0, "one_step": one_step_mismatch(scenario, plant.prediction_error)}
+        if mp.is_cwh:
+            mm = {"plant_mass": plant_mass, "propagator_mass": pm if implicit else None, "model_mass": 12.0}
+        else:
+            mm = {"fmu_parameters": dict(mp.parameters)}
+        mm["one_step"] = one_step_mismatch(scenario, plant.prediction_error)
         if implicit and mismatch:
             mm["backup_trajectory"] = {"horizon_steps": filters[0].backup_window,
                                        "max_position_m": describe(traj_dp), "max_velocity_mps": describe(traj_dv)}
         extra = {"trajectory": sources, "model_mismatch": mm, "plant": "fmu", "fmu": str(path),
+                 "fmu_mapping": {**mp.describe(), "state": plant.state_names, "inputs": plant.input_names},
                  "decisions": "local",
                  "step_ms_per_agent": run_s / max(1, steps * N) * 1e3}
         if implicit:
