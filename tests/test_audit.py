@@ -116,7 +116,9 @@ def test_sigterm_drains_every_decision_into_the_log(audited_run):
     assert "latched" in decided[len(run["got"]) - 2]["active"]  # latched before the reset ...
     assert all(r["active"] == [] for r in decided[len(run["got"]):])  # ... and not after it
     kinds = [r["kind"] for r in a1]
-    assert kinds.index(F.RESET) == len(run["got"]) + 1  # after the decisions and the refusal, before the new ones
+    # (a replica resets every agent when it takes the lead and when it steps down: logged too)
+    kinds = kinds[kinds.index(F.DECIDE):len(kinds) - kinds[::-1].index(F.DECIDE)]
+    assert kinds == [F.DECIDE] * len(run["got"]) + [F.REFUSED, F.RESET] + [F.DECIDE] * len(run["after_reset"])
     (ref,) = [r for r in a1 if r["kind"] == F.REFUSED]
     assert ref["code"] == "seq_regression" == run["refused"][0] and ref["seq"] == 1
     a2 = [r for r in recs if r["agent"] == "agent2"]
@@ -136,8 +138,9 @@ def test_replay_reports_every_decision_identical(audited_run, capsys):
     report = json.loads(capsys.readouterr().out)
     assert status == 0, report
     assert report["differences"] == [] and report["gaps"] == [] and report["errors"] == []
-    n = len(records_of(log_files(audited_run["path"])))
-    assert report["records"] == n and report["identical"] == report["compared"] >= n - 3
+    recs = records_of(log_files(audited_run["path"]))
+    recomputable = [r for r in recs if r["kind"] in (F.DECIDE, F.FAIL_SAFE, F.WATCHDOG)]
+    assert report["records"] == len(recs) and report["identical"] == report["compared"] == len(recomputable) >= 16
 
 
 def _rewrite_record(src: str, dst: str, record: int, change) -> None:
@@ -316,6 +319,15 @@ def test_rotation_keeps_the_configured_count(tmp_path):
     assert indices == sorted(indices, reverse=True) and indices[0] >= 4 and indices == list(range(indices[0], indices[0] - 3, -1))
     status, report = R.replay(log_files(path))
     assert status == 0 and any("rotated away" in n for n in report["notes"]), report
+
+
+def test_a_run_without_decisions_leaves_a_readable_log(tmp_path):
+    path = str(tmp_path / "e.log")
+    host = _host(path)
+    host.stop()
+    assert F.read_log(path).header["first_record"] == 0
+    status, report = R.replay([path])
+    assert status == 0 and report["records"] == 0 and report["errors"] == []
 
 
 def test_a_new_run_keeps_the_previous_log(tmp_path):

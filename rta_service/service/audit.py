@@ -135,8 +135,16 @@ class AuditLog:
         self._identity = identity
 
     def start(self) -> None:
-        if not self._thread.is_alive() and not self._closed:
-            self._thread.start()
+        """Write the first file's header (a run with no decision still leaves a readable log) and start the writer."""
+        if self._thread.is_alive() or self._closed:
+            return
+        if self._fd is not None and self._size == 0:
+            try:
+                instance, replica = self._identity()
+            except Exception:  # noqa: BLE001
+                instance, replica = None, None
+            self._write(b"", instance, replica, self._record_no)  # a failure: the first block writes it
+        self._thread.start()
 
     def close(self) -> None:
         """Drain, write, fsync and close (idempotent): nothing queued before this is lost."""
