@@ -16,8 +16,10 @@ service process' RSS over time and its least-squares slope in MB/min. ``--ramp``
 per rate on the same service and stops at the first overloaded one: the ``limit`` is the highest
 total rate with nothing lost and at most ``--late-limit`` late.
 
-Self-stopping: every phase ends after ``--seconds`` plus the timeout; a watchdog ends the run
-(and the service) after ``--max-seconds``. The service is always stopped before exit.
+Self-stopping: every phase stops sending after ``--seconds`` (what the sender could not send by
+then is ``unsent``: the client's own limit) and waits at most the timeout for the last replies; a
+guard stops sending after ``--max-seconds`` and ends the run (and the service) if even that hangs.
+The service is stopped before exit, on SIGTERM too.
 """
 
 from __future__ import annotations
@@ -124,19 +126,16 @@ def _percentiles(ms: np.ndarray) -> dict:
     return {"p50": round(float(p50), 3), "p90": round(float(p90), 3), "p99": round(float(p99), 3), "max": round(float(ms.max()), 3)}
 
 
-def _bodies(agents: list[str], x0, u, dt: float, n_per_agent: int, seq0: int):
+def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: float, options, seq0: int,
+          abort: threading.Event) -> dict:
+    """One open-loop phase at ``rate`` Hz per agent; the report of it. Sending stops at ``seconds`` (or
+    at ``abort``) even when the sender fell behind: what it could not send is ``unsent`` (a client limit)."""
     from rta_service.service import protocol as P
-
-    return {a: [P.encode_filter_request(seq0 + k, 0.01 * (seq0 + k), x0, u, dt) for k in range(n_per_agent)] for a in agents}
-
-
-def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: float, options, seq0: int) -> dict:
-    """One open-loop phase at ``rate`` Hz per agent; the report of it."""
     from rta_service.service.demo import make_scenario
 
     sc = make_scenario(len(agents))
+    x0 = sc.initial_state()
     per_agent = max(1, int(round(rate * seconds)))
-    bodies = _bodies(agents, sc.initial_state(), [0.5, 0.1], sc.dt, per_agent, seq0)
     n = per_agent * len(agents)
     out = Outcomes(n)
     keys = [f"rta/{SERVICE}/{a}/filter" for a in agents]
@@ -155,20 +154,26 @@ def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: flo
     sampler.start()
     step = 1.0 / (rate * len(agents))
     t0 = time.perf_counter() + 0.05
+    stop_at = t0 + seconds + 0.5
+    sent = 0
     for j in range(n):  # request j: agent j % N, its (j // N)-th request
         a = j % len(agents)
         due = t0 + j * step
-        wait = due - time.perf_counter()
-        if wait > 0:
-            time.sleep(wait)
+        now = time.perf_counter()
+        if now > stop_at or abort.is_set():
+            break
+        if due > now:
+            time.sleep(due - now)
+        k = seq0 + j // len(agents)
+        body = P.encode_filter_request(k, 0.01 * k, x0, [0.5, 0.1], sc.dt)
         out.planned[j] = due
         out.sent[j] = time.perf_counter()
-        session.get(keys[a], out.handler(zenoh, j), payload=bodies[agents[a]][j // len(agents)], encoding=enc,
-                    timeout=options.timeout)
+        session.get(keys[a], out.handler(zenoh, j), payload=body, encoding=enc, timeout=options.timeout)
+        sent += 1
     send_end = time.perf_counter()
     finished = 0
     deadline = time.monotonic() + options.timeout + 5.0
-    while finished < n and time.monotonic() < deadline:
+    while finished < sent and time.monotonic() < deadline:
         if out.done.acquire(timeout=0.1):
             finished += 1
     stop_rss.set()
@@ -176,15 +181,17 @@ def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: flo
     ok = out.kind == 1
     rtt_ms = (out.answered[ok] - out.sent[ok]) * 1e3
     late_ms = options.late_ms if options.late_ms is not None else 1e3 / rate
-    lag_ms = (out.sent - out.planned) * 1e3
+    lag_ms = (out.sent[:sent] - out.planned[:sent]) * 1e3
     report = {
         "agents": len(agents), "rate_hz_per_agent": rate, "target_rate_hz": rate * len(agents), "seconds": seconds,
-        "sent": int(n), "answered": int(ok.sum()), "errors": int((out.kind == 2).sum()),
-        "unanswered": int(n - ok.sum() - (out.kind == 2).sum()), "late_ms": late_ms, "late": int((rtt_ms > late_ms).sum()),
+        "planned": int(n), "sent": int(sent), "unsent": int(n - sent), "answered": int(ok.sum()),
+        "errors": int((out.kind == 2).sum()), "unanswered": int(sent - ok.sum() - (out.kind == 2).sum()),
+        "late_ms": late_ms, "late": int((rtt_ms > late_ms).sum()),
         "round_trip_ms": _percentiles(rtt_ms),
         "achieved_rate_hz": round(float(ok.sum() / max(send_end - t0, 1e-9)), 1),
         "send_lag_ms": _percentiles(lag_ms),
         "rss": rss_report(rss),
+        "client_rss_mb": rss_mb(os.getpid()),
     }
     return report
 
@@ -206,7 +213,15 @@ def run(options) -> dict:
 
     from rta_service.service.client import RTAClient
 
-    guard = threading.Timer(options.max_seconds, lambda: os.kill(os.getpid(), signal.SIGTERM))
+    abort = threading.Event()
+
+    def give_up():  # the run's hard stop: no more sending; if even the wind-down hangs, end it all
+        abort.set()
+        time.sleep(options.timeout + 30.0)
+        svc.p.kill()
+        os._exit(3)
+
+    guard = threading.Timer(options.max_seconds, give_up)
     guard.daemon = True
     svc = Service(options.agents, options.filter_kind)
     agents = [f"agent{i + 1}" for i in range(options.agents)]
@@ -223,10 +238,11 @@ def run(options) -> dict:
             rates = [float(r) for r in options.ramp.split(",")] if options.ramp else [options.rate]
             phases, seq0, limit = [], 1, None
             for rate in rates:
-                p = phase(c.session, zenoh, svc.p.pid, agents, rate, options.seconds, options, seq0)
+                p = phase(c.session, zenoh, svc.p.pid, agents, rate, options.seconds, options, seq0, abort)
                 seq0 += p["sent"] // len(agents) + 1
                 phases.append(p)
-                overloaded = p["unanswered"] > 0 or p["errors"] > 0 or p["late"] > options.late_limit * p["sent"]
+                overloaded = (p["unanswered"] > 0 or p["errors"] > 0 or p["unsent"] > 0
+                              or p["late"] > options.late_limit * p["sent"])
                 p["overloaded"] = bool(overloaded)
                 if overloaded:
                     break
@@ -267,6 +283,7 @@ def parse_args(argv: list[str] | None = None):
 
 
 def main(options) -> int:
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a SIGTERM still stops the service (run's finally)
     report = run(options)
     text = json.dumps(report)
     print(text)

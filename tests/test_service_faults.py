@@ -418,3 +418,57 @@ def test_a_short_soak_answers_every_request_with_bounded_memory(tmp_path):
     assert report["answered"] == report["sent"] and report["round_trip_ms"]["p50"] > 0
     rss = report["rss"]
     assert len(rss["samples"]) >= 4 and rss["growth_mb"] < 20.0, rss
+
+
+# ====================================================================== nothing lost from the audit log
+def test_nothing_the_service_answered_is_missing_from_the_audit_log(logs, tmp_path):
+    """The fuzz corpus' queries (every one refused), valid requests with retries, reordering and clock
+    jumps, then SIGTERM: the log holds one record per answer, of the answer's kind, nothing dropped,
+    and replay recomputes every decision identically."""
+    from rta_service.service.audit_format import read_log
+    from rta_service.service.replay import replay
+    from test_service_fuzz import SVC as FUZZ_SVC
+    from test_service_fuzz import FLOOR_SEQ, FLOOR_T, Sender, corpus
+
+    port, path = free_port(), tmp_path / "audit.log"
+    proc = serve(logs, port, "--service-name", FUZZ_SVC, "--filter-kind", "demo", "--audit-log", str(path),
+                 "--audit-flush-ms", "20")
+    try:
+        with RTAClient(connect=[ep(port)], service=FUZZ_SVC, timeout=5.0) as c:
+            c.wait_ready(READY_TIMEOUT)
+            answered = {"decide": 0, "retry": 0, "refused": 0}
+            for k in range(40):  # valid traffic, with a retry, a reordered request and a clock jump every 10
+                body = P.encode_filter_request(2 * k + 1, float(k), X0, [0.1 * (k % 12), 0.0], SC.dt)
+                assert c.filter_raw("agent1", body).status == "ok"
+                answered["decide"] += 1
+                if k % 10 == 0:
+                    c.filter_raw("agent1", body)
+                    answered["retry"] += 1
+                for late in ((2 * k, float(k)), (2 * k + 3, float(k) + 9000.0)):  # behind; a clock far ahead
+                    with pytest.raises(RTARequestError):
+                        c.filter("agent1", X0, [0.1, 0.0], SC.dt, t=late[1], seq=late[0])
+                    answered["refused"] += 1
+            for agent in SC.agents:  # the floors the corpus' regressions are built against
+                assert c.filter(agent, X0, [0.1, 0.0], SC.dt, t=FLOOR_T, seq=FLOOR_SEQ).status == "ok"
+                answered["decide"] += 1
+            queries = [case for case in corpus(7, 3000) if case.op == "query" and "*" not in case.key]
+            sender = Sender(c.session)
+            for i, case in enumerate(queries):
+                sender.send(i, case)
+            sender.drain()
+            assert all(len(sender.replies[i]) == 1 and sender.replies[i][0][0] == "err" for i in range(len(queries)))
+            answered["refused"] += len(queries)
+        assert proc.stop() == 0, proc.stderr()  # SIGTERM: the writer drains, fsyncs and closes
+    finally:
+        proc.stop()
+    records, dropped = [], {}
+    for f in sorted(tmp_path.glob("audit.log*")):
+        log = read_log(str(f))
+        records += log.records
+        dropped.update(log.dropped)
+        assert log.truncated_at is None
+    kinds = {k: sum(r["kind"] == k for r in records) for k in answered}
+    assert kinds == answered and not dropped, (kinds, answered, dropped)
+    assert [r["record"] for r in records] == list(range(records[0]["record"], records[0]["record"] + len(records)))
+    status, report = replay([str(f) for f in tmp_path.glob("audit.log*")])
+    assert status == 0 and report["compared"] >= answered["decide"] and not report["differences"], report
