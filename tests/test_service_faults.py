@@ -291,6 +291,41 @@ def test_a_desired_is_filtered_against_the_state_sent_before_it(flt):
     assert stale == [], f"{len(stale)} of {n} desired commands were filtered against an older state: {stale[:10]}"
 
 
+@pytest.mark.xfail(strict=True, reason="host.py (engineer B) records a desired's seq as the watchdog's before the seq rules "
+                   "refuse it; the one-line fix is in engineer C's report")
+def test_a_refused_desired_does_not_become_the_watchdogs_seq():
+    """docs/protocol.md: a refused message changes no bookkeeping, and the watchdog's fail-safe carries
+    the last desired seq: a desired refused as a regression must not become it."""
+    from rta_service.service.config import ServiceConfig
+    from rta_service.service.host import ServiceHost
+
+    host = ServiceHost(make_scenario(), ServiceConfig(scenario="demo", filter_kind="demo", warmup=False, deadline=60.0))
+    published = []
+
+    class Outlet:
+        def publish_safe(self, agent, body, encoding):
+            published.append(P.loads(body, encoding))
+            return True
+
+        def publish_error(self, agent, body):
+            return None
+
+        def instance_id(self):
+            return None
+
+        def replica(self):
+            return None
+
+    host.attach(Outlet())
+    for a in SC.agents:
+        assert host.handle_state(a, P.dumps({"v": 1, "t": 0.0, "x": X0.tolist()}), None) is None
+    desired = lambda seq: P.dumps({"v": 1, "seq": seq, "t": 0.0, "u_des": [0.1, 0.0], "dt": SC.dt})  # noqa: E731
+    assert host.handle_desired("agent1", desired(10), None)["seq"] == 10
+    assert host.handle_desired("agent1", desired(3), None) is None  # refused: seq_regression
+    host._on_stale("agent1", 61.0)  # what the watchdog calls once agent1's part is past its deadline
+    assert published[-1]["fallback"] == P.FALLBACK_WATCHDOG and published[-1]["seq"] == 10, published[-1]
+
+
 # ====================================================================== clock jumps
 def test_request_clock_jumps_are_bounded_and_refused_without_a_command(flt):
     ok = lambda seq, t: flt.filter("agent1", X0, [0.1, 0.0], SC.dt, t=t, seq=seq)  # noqa: E731
