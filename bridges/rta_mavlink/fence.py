@@ -158,12 +158,16 @@ def check_fence_items(items) -> None:
 def _convex_ccw(ne: np.ndarray, what: str) -> np.ndarray:
     """The vertices in positive orientation in (n, e) coordinates (clockwise seen from above), checked convex."""
     n = len(ne)
-    cross = [float(np.cross(ne[(k + 1) % n] - ne[k], ne[(k + 2) % n] - ne[(k + 1) % n])) for k in range(n)]
-    area = 0.5 * sum(float(np.cross(ne[k], ne[(k + 1) % n])) for k in range(n))
+
+    def cross(a, b):
+        return float(a[0] * b[1] - a[1] * b[0])
+
+    turns = [cross(ne[(k + 1) % n] - ne[k], ne[(k + 2) % n] - ne[(k + 1) % n]) for k in range(n)]
+    area = 0.5 * sum(cross(ne[k], ne[(k + 1) % n]) for k in range(n))
     if abs(area) < 1e-6:
         raise FenceError(f"{what}: the polygon is degenerate (area {area:.3g} m²)")
     sign = 1.0 if area > 0 else -1.0
-    if any(sign * c < -1e-9 for c in cross):
+    if any(sign * c < -1e-9 for c in turns):
         raise FenceError(f"{what}: the inclusion polygon is not convex; the RTA enforces convex inclusion fences "
                          f"(split it, or upload its convex part)")
     return ne if sign > 0 else ne[::-1]

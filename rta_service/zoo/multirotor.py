@@ -100,7 +100,7 @@ def _num(name, v, *, positive=False, nonneg=False, lo=None, hi=None) -> float:
         raise ScenarioOptionError(f"multirotor option {name} must be a finite number, got {v!r}")
     v = float(v)
     if positive and not v > 0 or nonneg and v < 0 or lo is not None and v < lo or hi is not None and v > hi:
-        need = "> 0" if positive else ">= 0" if nonneg else f"in [{lo}, {hi}]"
+        need = (f"in (0, {hi}]" if hi is not None else "> 0") if positive else ">= 0" if nonneg else f"in [{lo}, {hi}]"
         raise ScenarioOptionError(f"multirotor option {name} must be {need}, got {v!r}")
     return v
 
