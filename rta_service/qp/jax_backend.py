@@ -34,6 +34,7 @@ from jax import lax
 
 from rta_service import small
 from rta_service import status as st
+from rta_service.qp import kkt
 from rta_service.qp.types import QPSolution
 from rta_service.qp.verify import row_scale, verify
 
@@ -52,15 +53,24 @@ def solve_qp_jax(P, q, A, b, lb, ub, *, max_iter: int = 50, tol: float = 1e-9, c
     (adds + drops + the final optimality check). ``check=False`` skips the
     final :func:`verify` (status ``verify_failed``) for callers that verify
     the answer themselves, as the safety QP does.
+
+    Differentiable (``jax.grad``, ``jax.vjp``, ``jax.jvp``) in all six inputs
+    through the final active set's KKT system (:mod:`rta_service.qp.kkt`,
+    docs/differentiable.md); the forward computation is this solver's, unchanged.
     """
     f64 = jnp.float64
-    P = jnp.asarray(P, f64)
     q = jnp.asarray(q, f64)
     nz = q.shape[-1]
-    A = jnp.asarray(A, f64).reshape(-1, nz)
-    b = jnp.asarray(b, f64).reshape(-1)
-    lb = jnp.asarray(lb, f64)
-    ub = jnp.asarray(ub, f64)
+    args = (jnp.asarray(P, f64), q, jnp.asarray(A, f64).reshape(-1, nz), jnp.asarray(b, f64).reshape(-1),
+            jnp.asarray(lb, f64), jnp.asarray(ub, f64))
+    return kkt.differentiable(solve_with_active_set, max_iter, tol, check, *args)
+
+
+def solve_with_active_set(P, q, A, b, lb, ub, max_iter: int, tol: float, check: bool):
+    """``(QPSolution, act)``: the solve, and the solver's final active set over all ``p + 2·nz`` half-spaces
+    (rows of ``A``, then ``z ≥ lb``, then ``z ≤ ub``; linearly independent by construction)."""
+    f64 = jnp.float64
+    nz = q.shape[-1]
     p = A.shape[0]
     m = p + 2 * nz
 
@@ -179,4 +189,4 @@ def solve_qp_jax(P, q, A, b, lb, ub, *, max_iter: int = 50, tol: float = 1e-9, c
     zf = jnp.where(jnp.isfinite(zsol), zsol, 0.0)
     near = jnp.abs(small.matvec(As, zf) - b) <= _ACTIVE_TOL * row_scale(As, b, zf, jnp)
     active = slot_pos | (near & (b > -jnp.inf))
-    return QPSolution(z=zsol, status=status, active=active, iterations=out["it"].astype(jnp.int32))
+    return QPSolution(z=zsol, status=status, active=active, iterations=out["it"].astype(jnp.int32)), out["act"]
