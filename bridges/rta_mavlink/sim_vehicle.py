@@ -388,6 +388,11 @@ class SimVehicle:
         if self.state.mode == self.cfg.offboard_mode and self.state.armed:
             self._offboard_hold = False
 
+    @property
+    def last_setpoint_t(self) -> float:
+        """The vehicle time of the last usable setpoint (−inf: none yet)."""
+        return self._sp_t
+
     def stream_fresh(self) -> bool:
         return self._sp is not None and self.state.t - self._sp_t <= self.cfg.timeout
 
