@@ -12,7 +12,9 @@ rate)`` whether or not the one before was answered (what a control loop does), e
 Reported: requests sent, answered, refused (an error reply), unanswered (no reply within the timeout,
 or none at all), late (round trip over ``--late-ms``, default one period); round-trip percentiles;
 the achieved rate; how late the sender itself was (to tell a client limit from a service one); the
-service process' RSS over time and its least-squares slope in MB/min. ``--ramp`` runs one phase
+service process' RSS over time and its least-squares slope in MB/min, over the whole phase and over
+its second half (the status' latency window, 8192 requests per agent, fills first: up to ~0.3 MB
+per agent, bounded). ``--ramp`` runs one phase
 per rate on the same service and stops at the first overloaded one: the ``limit`` is the highest
 total rate with nothing lost and at most ``--late-limit`` late.
 
@@ -204,6 +206,9 @@ def rss_report(samples: list[tuple[float, float]]) -> dict:
         out.update(start_mb=float(mb[0]), end_mb=float(mb[-1]), growth_mb=round(float(mb[-1] - mb[0]), 3))
         if len(samples) >= 3 and t[-1] > t[0]:
             out["slope_mb_per_min"] = round(float(np.polyfit(t / 60.0, mb, 1)[0]), 4)
+        late = t >= t[-1] / 2  # the second half: past the warm-up and the status' latency windows filling
+        if late.sum() >= 3:
+            out["slope_second_half_mb_per_min"] = round(float(np.polyfit(t[late] / 60.0, mb[late], 1)[0]), 4)
     return out
 
 
