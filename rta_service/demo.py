@@ -5,6 +5,12 @@ The paper's 5-deputy inspection as a co-simulation: the bundled CWH FMU
 mode on a free loopback port, and every filter decision (one per deputy per
 step, 2000 steps) is a request to it over Zenoh. It is ``cosim`` with the
 scenario, filter kind and mode fixed (:func:`rta_service.cosim.cli.main`).
+
+``rta-service demo mavlink``: the MAVLink bridge (``bridges/rta_mavlink``,
+docs/mavlink.md) on loopback: a simulated vehicle flown at a keep-out and out
+through its fence, with and without the bridge
+(:mod:`rta_mavlink.demo_flight`). ``rta-service demo`` itself is unchanged: the
+sub-command is optional.
 """
 
 from __future__ import annotations
@@ -29,3 +35,9 @@ def add_commands(subparsers) -> None:
                     "prints the summary and writes summary.json, trajectory.npz and figures.")
     add_run_flags(d, "rta-demo-out", "number of steps (default 2000)")
     d.set_defaults(func=flags.command(demo_options, main, usage_status=EXIT_ERROR))
+    try:  # the bridge is its own package (bridges/): without it, `demo` is just the inspection
+        from rta_mavlink import demo_flight
+    except ImportError:
+        return
+    sub = d.add_subparsers(dest="demo", metavar="{mavlink}", help="another demo instead of the inspection (optional)")
+    demo_flight.add_parser(sub)

@@ -106,6 +106,7 @@ class Counters:
         self.hold_reasons = collections.Counter()
         self.statustexts: list[tuple[int, str]] = []
         self.latency_us: collections.deque = collections.deque(maxlen=100_000)  # setpoint in -> out, this process
+        self.service_us: collections.deque = collections.deque(maxlen=100_000)  # of which inside the service
 
 
 class Bridge:
@@ -140,6 +141,7 @@ class Bridge:
         self._intervention_len = 0
         self._last_out = -math.inf
         self._service_ok = True
+        self._last_target = (1, 1)  # before the autopilot's first heartbeat: whom the offboard side addressed
         self._last_source = (255, 190)  # the hold's (system, component): the offboard controller's, once seen
         self._text_seq = 0
         self._text_lock = threading.Lock()
@@ -212,6 +214,8 @@ class Bridge:
         self.counters.setpoints += 1
         self._engaged = True
         self._last_source = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.target_system:
+            self._last_target = (msg.target_system, msg.target_component or 1)
         x = self.state.fresh_state()
         try:
             sp = S.parse(msg, x[:3] if x is not None else np.zeros(3), self.state.fresh_yaw(), self.state.home,
@@ -271,6 +275,7 @@ class Bridge:
         if not self._service_ok:
             self._service_ok = True
         self.counters.decisions += 1
+        self.counters.service_us.append(reply.latency_us)
         self._note_fallback(reply.fallback if reply.fallback is not None or reply.status == "ok" else reply.status)
         self._note_intervention(bool(reply.intervening), reply.active)
         if not reply.intervening and forwardable:
@@ -299,7 +304,7 @@ class Bridge:
             self._text(severity, f"RTA hold: {text}")
             self._hold_reason = reason
             self._note_intervention(False, ())
-        sysid, compid = self.state.target()
+        sysid, compid = self._target()
         seq = self._latest.msg.get_header().seq if self._latest is not None else 0
         src = self._last_source
         msg = S.hold_message(sysid, compid, int(time.monotonic() * 1e3))
@@ -307,6 +312,12 @@ class Bridge:
             self.counters.holds += 1
             self.counters.hold_reasons[reason] += 1
             self._last_out = time.monotonic()
+
+    def _target(self) -> tuple[int, int]:
+        """The autopilot's (system, component): its heartbeat's, else what the offboard side addressed."""
+        if self.state.heartbeat is not None:
+            return self.state.target()
+        return self._last_target
 
     # ------------------------------------------------------------------ STATUSTEXT
     def _note_intervention(self, intervening: bool, active) -> None:
@@ -337,7 +348,7 @@ class Bridge:
         log.info("%s: %s", severity, text)
         body = text.encode("utf-8")[:STATUSTEXT_LEN]
         msg = mavlink.MAVLink_statustext_message(SEVERITY[severity], body, 0, 0)
-        sysid, _ = self.state.target()
+        sysid, _ = self._target()
         with self._text_lock:
             self._text_seq = (self._text_seq + 1) & 0xFF
             seq = self._text_seq

@@ -63,7 +63,7 @@ def scenario_options(path: str | None) -> dict:
     from rta_service.service import config as C
 
     cfg = C.load(path)
-    if cfg.scenario not in (None, "multirotor"):
+    if cfg.scenario not in (None, "multirotor", "rta_service.zoo.multirotor:make"):
         raise ConfigError("--service-config", f"{path!r} serves scenario {cfg.scenario!r}: the bridge speaks the "
                                               "multirotor scenario ([scenario] name = \"multirotor\")")
     return dict(cfg.scenario_options)
@@ -215,6 +215,7 @@ def summary(bridge) -> dict:
             "interventions": c.interventions, "replaced": c.replaced, "holds": c.holds,
             "hold_reasons": dict(c.hold_reasons), "refused": dict(c.refused), "fallbacks": dict(c.fallbacks),
             "statustexts": [t for _, t in c.statustexts][-50:], "latency_us": {"n": len(lat), "p50": pct(0.5), "p99": pct(0.99)},
+            "service_us_p50": sorted(c.service_us)[len(c.service_us) // 2] if c.service_us else None,
             "rejected": {"offboard": bridge.offboard.rejected, "autopilot": bridge.autopilot.rejected}}
 
 

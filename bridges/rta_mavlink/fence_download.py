@@ -136,3 +136,26 @@ def service_config_text(options: dict, scenario: str = "multirotor", header: str
                                                               "[scenario.options]"]
     lines += [f"{k} = {toml_value(v)}" for k, v in options.items()]
     return "\n".join(lines) + "\n"
+
+
+def upload(link: Link, items, component: int = 191, timeout: float = 10.0) -> None:
+    """Upload fence ``items`` (``rta_mavlink.fence.MissionItem``) to the vehicle, as a ground station does
+    (``MISSION_COUNT`` → the vehicle asks for each item → ``MISSION_ACK``); the demo's pilot uses it."""
+    hb = wait_heartbeat(link, timeout)
+    sysid, compid = hb.get_srcSystem(), hb.get_srcComponent()
+    req = _Requester(link, sysid, compid, component)
+    items = list(items)
+    msgs = [mavlink.MAVLink_mission_item_int_message(sysid, compid, i, it.frame, it.command, 0, 1, it.param1, it.param2,
+                                                     it.param3, it.param4, it.x, it.y, it.z, FENCE)
+            for i, it in enumerate(items)]
+    want = req.ask(mavlink.MAVLink_mission_count_message(sysid, compid, len(msgs), FENCE),
+                   lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST")
+                   and getattr(m, "mission_type", FENCE) == FENCE, "MISSION_COUNT")
+    while True:
+        if want.get_type() == "MISSION_ACK":
+            return
+        if not 0 <= want.seq < len(msgs):
+            raise FenceError(f"the vehicle asked for fence item {want.seq} of {len(msgs)}")
+        want = req.ask(msgs[want.seq], lambda m: (m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST")
+                                                  or (m.get_type() == "MISSION_ACK" and m.type == 0))
+                       and getattr(m, "mission_type", FENCE) == FENCE, f"MISSION_ITEM_INT {want.seq}")
