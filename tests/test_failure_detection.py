@@ -7,7 +7,7 @@
    requests meanwhile time out (``RTATimeout``), and it is seen again once resumed;
 3. a SIGKILLed service in peer mode gives an empty reply set on the wire, which every client
    call turns into ``RTAUnavailable`` at once, never an empty result or a wait for the timeout;
-4. behind a router, a stopped replica does not slow the survivor: the client keeps its rate.
+4. behind a router, a stopped standby replica does not slow the leader: the client keeps its rate.
 """
 
 from __future__ import annotations
@@ -239,7 +239,11 @@ def test_stopped_replica_does_not_slow_the_survivor(fleet):
             assert time.monotonic() < end, "the second replica never became reachable"
         ok_before, failed_before, _, k = _run(c, 1.0, 0)
         assert failed_before == 0 and ok_before > 10
-        victim, survivor = fleet.replicas
+        # the standby is stopped: only the leader decides (a stopped leader is a failover, whose cost
+        # tests/test_service_replicas.py bounds by the lease)
+        roles = {st["instance"]["pid"]: st["replica"]["role"] for st in _answering(c)}
+        victim, survivor = sorted(fleet.replicas, key=lambda p: roles[p.p.pid] == "leader")
+        assert roles[survivor.p.pid] == "leader" and roles[victim.p.pid] == "standby", roles
         os.kill(victim.p.pid, signal.SIGSTOP)
         t_stop = time.monotonic()
         ok_after, failed_after, worst, k = _run(c, 1.5, k)

@@ -20,8 +20,10 @@ of :data:`rta_service.service.protocol.ERROR_CODES`). A call never returns
 ``None`` or an empty answer.
 
 How a query is read (what any client must do, docs/protocol.md "Transport"):
-replies are taken as they arrive (consolidation NONE), so the first replica to
-answer decides and a stopped one behind a router costs nothing; an OK reply is
+replies are taken as they arrive (consolidation NONE), so the leading replica's
+answer is taken at once and a stopped standby behind a router costs nothing (only
+the elected leader of the replicas answers filter and reset queries; each reply's
+attachment names it and its election term: ``FilterReply.replica`` / ``.term``); an OK reply is
 preferred to an error reply; a reply set that ends with no reply at all (in
 peer mode, what a killed service gives: no queryable is left on the key) is
 :class:`RTAUnavailable` at once, not a timeout; Zenoh's own ``Timeout`` error
@@ -76,13 +78,38 @@ class FilterReply:
     fallback: str | None
     latency_us: float
     raw: dict
+    # the replica that decided (the reply's attachment, docs/protocol.md "Replicas and failover"):
+    # its Zenoh id and its election term. A new term means a failover: that replica started every
+    # agent from its filter's initial state, as after a reset.
+    replica: str | None = None
+    term: int | None = None
 
     @classmethod
-    def from_message(cls, obj: dict) -> "FilterReply":
+    def from_message(cls, obj: dict, attachment: bytes | None = None) -> "FilterReply":
         obj = P.parse_reply(obj)
+        replica, term = _decider(attachment)
         return cls(int(obj["seq"]), np.asarray(obj["u"], dtype=np.float64), bool(obj["intervening"]),
                    tuple(obj["active"]), dict(obj["values"]), str(obj["status"]), obj["fallback"],
-                   float(obj["latency_us"]), obj)
+                   float(obj["latency_us"]), obj, replica, term)
+
+
+def _decider(attachment: bytes | None) -> tuple[str | None, int | None]:
+    """``(zid, term)`` from a reply's attachment ``{"zid": str, "term": int}``; ``(None, None)`` when it
+    is absent or not that (the decision itself is in the payload; the attachment only says who)."""
+    if not attachment:
+        return None, None
+    try:
+        obj = json.loads(attachment)
+        zid, term = obj["zid"], obj["term"]
+    except (ValueError, TypeError, KeyError):
+        return None, None
+    ok = isinstance(zid, str) and type(term) is int
+    return (zid, term) if ok else (None, None)
+
+
+def _attachment(sample: Any) -> bytes | None:
+    att = getattr(sample, "attachment", None)
+    return None if att is None else att.to_bytes()
 
 
 def _zconfig(mode: str, connect: list[str], listen: list[str] | None, connect_timeout_ms: int,
@@ -174,7 +201,8 @@ class RTAClient:
                     self._alive.clear()
 
     def wait_ready(self, timeout: float = 10.0) -> None:
-        """Block until the service's liveliness token is seen; RTAUnavailable otherwise."""
+        """Block until the service's liveliness token is seen (declared by the replica that leads, so:
+        until a replica decides); RTAUnavailable otherwise."""
         if not self._alive.wait(timeout):
             raise RTAUnavailable(f"no liveliness token {self.keys.alive} within {timeout} s")
 
@@ -183,8 +211,8 @@ class RTAClient:
         return self._alive.is_set()
 
     # ------------------------------------------------------------------ queries
-    def _query(self, key: str, payload: bytes | None, timeout: float, encoding=None) -> tuple[bytes, Any]:
-        """The first OK reply's (payload, encoding), with ``retries`` more attempts on a timeout or an
+    def _query(self, key: str, payload: bytes | None, timeout: float, encoding=None) -> tuple[bytes, Any, bytes | None]:
+        """The first OK reply's (payload, encoding, attachment), with ``retries`` more attempts on a timeout or an
         empty reply set; raises RTARequestError, RTATimeout or RTAUnavailable, never returns nothing."""
         last_exc: RTAError | None = None
         for attempt in range(1 + self.retries):
@@ -197,7 +225,7 @@ class RTAClient:
         assert last_exc is not None
         raise last_exc
 
-    def _query_once(self, key: str, payload: bytes | None, timeout: float, encoding=None) -> tuple[bytes, Any]:
+    def _query_once(self, key: str, payload: bytes | None, timeout: float, encoding=None) -> tuple[bytes, Any, bytes | None]:
         # consolidation NONE: each reply as it arrives. Zenoh's default for a plain key waits for
         # every queryable that was sent the query to answer or time out, so one stopped replica
         # behind a router held every answer of the live one to the full timeout (2 Hz at 0.5 s).
@@ -210,7 +238,7 @@ class RTAClient:
         for reply in self.session.get(key, **kwargs):
             ok = reply.ok
             if ok is not None:  # the first OK decides; leaving the loop drops the other replies
-                return ok.payload.to_bytes(), ok.encoding
+                return ok.payload.to_bytes(), ok.encoding, _attachment(ok)
             err = reply.err
             if err is None:
                 continue
@@ -249,11 +277,11 @@ class RTAClient:
 
     def filter_raw(self, agent: str, payload: bytes, timeout: float | None = None, encoding=None) -> FilterReply:
         """Send a pre-encoded request body (tests use it to send malformed requests)."""
-        out, enc = self._query(self.keys.filter(agent), payload, self.timeout if timeout is None else timeout, encoding)
-        return FilterReply.from_message(self._decode(out, enc))
+        out, enc, att = self._query(self.keys.filter(agent), payload, self.timeout if timeout is None else timeout, encoding)
+        return FilterReply.from_message(self._decode(out, enc), att)
 
     def status(self, timeout: float | None = None) -> dict:
-        out, enc = self._query(self.keys.status, None, self.timeout if timeout is None else timeout)
+        out, enc, _ = self._query(self.keys.status, None, self.timeout if timeout is None else timeout)
         return self._decode(out, enc)
 
     def status_all(self, timeout: float | None = None) -> list[dict]:
@@ -276,7 +304,7 @@ class RTAClient:
         """Reset the filter state and seq/t bookkeeping (one agent, or all)."""
         key = self.keys.reset if agent is None else self.keys.agent_reset(agent)
         body = P.dumps({"v": P.PROTOCOL_VERSION}, P.JSON)  # the reset payload the protocol asks for
-        out, enc = self._query(key, body, self.timeout if timeout is None else timeout, encoding=self._zenoh.Encoding(P.JSON))
+        out, enc, _ = self._query(key, body, self.timeout if timeout is None else timeout, encoding=self._zenoh.Encoding(P.JSON))
         if agent is None:
             self._seq.clear()
         else:
@@ -308,7 +336,7 @@ class RTAClient:
 
         def on_sample(sample):
             try:
-                callback(FilterReply.from_message(self._decode(sample.payload.to_bytes(), sample.encoding)))
+                callback(FilterReply.from_message(self._decode(sample.payload.to_bytes(), sample.encoding), _attachment(sample)))
             except Exception:  # noqa: BLE001 - never raise into zenoh
                 pass
 

@@ -12,7 +12,9 @@ the two sides name the same keys by construction (the table in
     rta/<svc>/<agent>/reset     queryable       reset one agent
     rta/<svc>/reset             queryable       reset every agent
     rta/<svc>/status            queryable       status and counters
-    rta/<svc>/alive             liveliness      present while serving
+    rta/<svc>/alive             liveliness      present while a replica leads (decides)
+    rta/<svc>/replica/<rank>/<zid>          liveliness  one per running replica (the election's members)
+    rta/<svc>/leader/<term>/<rank>/<zid>    liveliness  the leading replica's claim (the election's leader)
 
 ``<svc>`` is one key chunk (``config.check_service_name`` refuses ``/`` and
 wildcards), so the agent is always the third chunk of a per-agent key. The
@@ -30,6 +32,8 @@ ROOT = "rta"  # the first chunk of every key
 ANY_AGENT = "*"  # the agent chunk of the service's declarations: one per key kind, not per agent
 
 _AGENT_CHUNK = 2  # rta / <svc> / <agent> / ...
+_MEMBER = "replica"  # rta / <svc> / replica / <rank> / <zid>: five chunks, never a per-agent key (four)
+_LEADER = "leader"  # rta / <svc> / leader / <term> / <rank> / <zid>
 
 
 @dataclass(frozen=True)
@@ -74,6 +78,33 @@ class ServiceKeys:
     def alive(self) -> str:
         return f"{self.prefix}/alive"
 
+    # ---------------------------------------------------------------- replica election (liveliness)
+    def member(self, rank: int, zid: str) -> str:
+        """A running replica's token: ``rank`` orders the replicas (the lowest standby is next to lead)."""
+        return f"{self.prefix}/{_MEMBER}/{int(rank)}/{zid}"
+
+    @property
+    def members(self) -> str:
+        return f"{self.prefix}/{_MEMBER}/*/*"
+
+    def claim(self, term: int, rank: int, zid: str) -> str:
+        """The leading replica's token: ``term`` counts the elections (a higher term wins a split brain)."""
+        return f"{self.prefix}/{_LEADER}/{int(term)}/{int(rank)}/{zid}"
+
+    @property
+    def claims(self) -> str:
+        return f"{self.prefix}/{_LEADER}/*/*/*"
+
+    def parse_member(self, key: Any) -> tuple[int, str]:
+        """``(rank, zid)`` of a member token's key; ValueError for any other key."""
+        rank, zid = _tail(key, f"{self.prefix}/{_MEMBER}/", 2)
+        return _nonneg_int(rank, key), zid
+
+    def parse_claim(self, key: Any) -> tuple[int, int, str]:
+        """``(term, rank, zid)`` of a leader claim's key; ValueError for any other key."""
+        term, rank, zid = _tail(key, f"{self.prefix}/{_LEADER}/", 3)
+        return _nonneg_int(term, key), _nonneg_int(rank, key), zid
+
 
 def is_wildcard(key: Any) -> bool:
     """Whether a key expression has a wildcard chunk (``*``, ``**`` or ``$*``, all spelled with ``*``).
@@ -98,3 +129,17 @@ def reset_agents(key: Any) -> list[str] | None:
     ``rta/<svc>/<agent>/reset``, None (every agent) for ``rta/<svc>/reset``."""
     chunks = str(key).split("/")
     return [chunks[_AGENT_CHUNK]] if len(chunks) == 4 else None
+
+
+def _tail(key: Any, head: str, n: int) -> list[str]:
+    key = str(key)
+    chunks = key[len(head):].split("/") if key.startswith(head) else []
+    if len(chunks) != n or not all(chunks) or "*" in key:
+        raise ValueError(f"not a {head}{'/'.join(['...'] * n)} token key: {key!r}")
+    return chunks
+
+
+def _nonneg_int(chunk: str, key: Any) -> int:
+    if not (chunk.isascii() and chunk.isdigit()):  # ASCII digits only: no sign, no spaces, no "1e3"
+        raise ValueError(f"not a non-negative integer chunk {chunk!r} in token key {str(key)!r}")
+    return int(chunk)

@@ -3,8 +3,9 @@
 The decisions are the :class:`~rta_service.service.host.ServiceHost`'s; the
 :class:`~rta_service.service.zenoh_transport.ZenohTransport` carries them; the
 keys come from :mod:`~rta_service.service.keyexpr`. This module only composes
-the two and keeps the start/stop order (warm up, declare, token last; token
-first, session last).
+the two and keeps the start/stop order (warm up, declare, join the replica
+election last; leave it first, session last). ``READY`` is printed once the
+election has settled: its line says the replica's role (``replica``).
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ class RTAServer:
     def describe(self) -> dict:
         return {"service": self.cfg.name, "scenario": str(getattr(self.scenario, "name", "?")), "agents": self.agent_names,
                 "mode": self.cfg.zenoh.mode, "listen": self.cfg.zenoh.listen, "connect": self.cfg.zenoh.connect,
-                "key_prefix": self.prefix}
+                "key_prefix": self.prefix, "replica": self.transport.replica()}
 
     def __enter__(self) -> "RTAServer":
         return self.start()

@@ -9,11 +9,22 @@ back what the host returns; it decides nothing itself. It is also the host's
     with ZenohTransport(host, ServiceKeys("rta"), cfg.zenoh):
         ...  # serving
 
-Order: the session is opened first and closed last; the liveliness token is
-declared last (its presence means every declaration is in place) and withdrawn
-first. The declarations are undone in reverse order by one
+Order: the session is opened first and closed last; the replica election
+(:mod:`~rta_service.service.replica`) starts last, once every declaration is in
+place, and stops first. The declarations are undone in reverse order by one
 :class:`contextlib.ExitStack`, whose bottom entry is the session itself
 (``zenoh.Session`` is a context manager). No exception leaves a Zenoh callback.
+
+Replicas: every replica with the same service name declares the same keys, so every
+one receives every query and stream message; only the elected leader hands them to
+the host. A standby drops filter and reset queries unanswered, drops state and desired
+samples, publishes nothing, and answers only status queries (with its role). Promotion
+resets every agent (the host's ``reset``: filter state, seq/t bookkeeping, watchdog),
+then opens the gate and declares the liveliness token ``rta/<svc>/alive``, which
+therefore means "a replica decides here"; demotion closes the gate, withdraws the
+token and resets again. Every filter reply and ``safe`` message carries the attachment
+``{"zid": ..., "term": ...}`` of the replica that decided it (docs/protocol.md, "Replicas
+and failover").
 
 Wildcards: a query or sample on a key expression with a wildcard chunk (``get("rta/**")``)
 reaches these declarations too. Only the status queryable answers it (with its own concrete
@@ -24,6 +35,7 @@ steps a filter, resets anything, or reaches a handler with a ``*`` for an agent.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 from typing import Any, Callable
 
@@ -33,6 +45,7 @@ from rta_service.service import protocol as P
 from rta_service.service.config import ZenohSettings, zenoh_config
 from rta_service.service.host import ServiceHost
 from rta_service.service.keyexpr import ANY_AGENT, ServiceKeys, agent_of, is_wildcard, reset_agents
+from rta_service.service.replica import SETTLE_S, ReplicaElection
 
 log = logging.getLogger("rta_service.service")
 
@@ -57,43 +70,68 @@ def _quietly(undeclare: Callable[[], Any]) -> Callable[[], None]:
 class ZenohTransport:
     """The host's queryables, subscribers, publishers and liveliness token on one session."""
 
-    def __init__(self, host: ServiceHost, keys: ServiceKeys, settings: ZenohSettings):
+    def __init__(self, host: ServiceHost, keys: ServiceKeys, settings: ZenohSettings, settle_s: float = SETTLE_S):
         self.host = host
         self.keys = keys
         self.settings = settings
+        self.settle_s = settle_s
         self.session: zenoh.Session | None = None
         self._publishers: dict[str, Any] = {}
         self._encodings = {e: zenoh.Encoding(e) for e in P.ENCODINGS}  # built once, not per reply
         self._stack = contextlib.ExitStack()
+        self._election: ReplicaElection | None = None
+        # the gate: only a leader hands messages to the host (a plain bool: read once per message)
+        self._leading = False
+        self._attachment: bytes | None = None  # {"zid", "term"} of this leader, on every reply it sends
+        self._alive_token = None
 
     # ------------------------------------------------------------------ Outlet
     def publish_safe(self, agent: str, body: bytes, encoding: str) -> bool:
         pub = self._publishers.get(agent)
-        if pub is None:
+        if pub is None or not self._leading:  # a standby publishes nothing (the watchdog's included)
             return False
-        pub.put(body, encoding=self._encodings[encoding])
+        pub.put(body, encoding=self._encodings[encoding], attachment=self._attachment)
         return True
 
     def publish_error(self, agent: str, body: bytes) -> None:
-        if self.session is not None:
+        if self.session is not None and self._leading:
             self.session.put(self.keys.error(agent), body, encoding=_JSON)
 
     def instance_id(self) -> str | None:
         return None if self.session is None else str(self.session.zid())
 
     def replica(self) -> dict | None:
-        return None
+        return None if self._election is None else self._election.describe()
+
+    # ------------------------------------------------------------------ election (its own thread)
+    def _promote(self, term: int) -> None:
+        """Start deciding: every agent from its filter's initial state, as after a reset (fail-closed:
+        no latch, backup-controller state, seq/t floor or watchdog carried over), then the gate,
+        then the token clients wait for."""
+        self.host.reset()
+        self._attachment = json.dumps({"zid": self.instance_id(), "term": int(term)}).encode()
+        self._leading = True
+        self._alive_token = self.session.liveliness().declare_token(self.keys.alive)
+
+    def _demote(self) -> None:
+        """Stop deciding: the gate first, then the token, then a reset (nothing of this term is
+        left for a later one; the watchdog is disarmed)."""
+        self._leading = False
+        token, self._alive_token = self._alive_token, None
+        if token is not None:
+            _quietly(token.undeclare)()
+        self.host.reset()
 
     # ------------------------------------------------------------------ callbacks
     def _on_filter(self, query):
         try:
             key = query.key_expr
-            if is_wildcard(key):  # a discovery sweep, not a request: no answer, no state change
+            if not self._leading or is_wildcard(key):  # a standby, or a discovery sweep: no answer, no state change
                 return
             payload = query.payload.to_bytes() if query.payload is not None else b""
             ok, body, enc = self.host.handle_filter(agent_of(key), payload, _encoding_name(query.encoding))
             if ok:
-                query.reply(key, body, encoding=self._encodings[enc])
+                query.reply(key, body, encoding=self._encodings[enc], attachment=self._attachment)
             else:
                 query.reply_err(body, encoding=self._encodings[enc])
         except Exception:  # noqa: BLE001
@@ -120,7 +158,7 @@ class ZenohTransport:
     def _on_reset(self, query):
         try:
             key = query.key_expr
-            if is_wildcard(key):  # only a query on the exact reset key resets
+            if not self._leading or is_wildcard(key):  # only the leader, only on the exact reset key
                 return
             payload = query.payload.to_bytes() if query.payload is not None else b""
             ok, body = self.host.handle_reset(reset_agents(key), payload, _encoding_name(query.encoding))
@@ -130,7 +168,7 @@ class ZenohTransport:
 
     def _on_state(self, sample):
         try:
-            if is_wildcard(sample.key_expr):  # a put on a wildcard key names no agent
+            if not self._leading or is_wildcard(sample.key_expr):  # a put on a wildcard key names no agent
                 return
             self.host.handle_state(agent_of(sample.key_expr), sample.payload.to_bytes(), _encoding_name(sample.encoding))
         except Exception:  # noqa: BLE001
@@ -138,7 +176,7 @@ class ZenohTransport:
 
     def _on_desired(self, sample):
         try:
-            if is_wildcard(sample.key_expr):
+            if not self._leading or is_wildcard(sample.key_expr):
                 return
             self.host.handle_desired(agent_of(sample.key_expr), sample.payload.to_bytes(), _encoding_name(sample.encoding))
         except Exception:  # noqa: BLE001
@@ -146,8 +184,9 @@ class ZenohTransport:
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> "ZenohTransport":
-        """Open the session, declare everything, start the host, then declare the token. A failure on the
-        way undoes what was done (declarations, the host's watchdog, the session) and is raised."""
+        """Open the session, declare everything, start the host, then join the replica election (a
+        lone replica leads, and declares the token, before this returns). A failure on the way undoes
+        what was done (election, declarations, the host's watchdog, the session) and is raised."""
         try:
             return self._open()
         except BaseException:
@@ -172,13 +211,15 @@ class ZenohTransport:
         ):
             stack.callback(_quietly(entity.undeclare))
         self.host.start()
-        # the token last: its presence means every declaration above is in place
-        token = s.liveliness().declare_token(keys.alive)
-        stack.callback(_quietly(token.undeclare))
+        # the election last: a leader's token means every declaration above is in place
+        self._election = ReplicaElection(s, keys, self._promote, self._demote, settle_s=self.settle_s)
+        stack.callback(self._election.stop)
+        self._election.start()
         return self
 
     def close(self) -> None:
-        """Withdraw the token first, then everything else, the session last; idempotent."""
+        """Leave the election first (the gate closes, the tokens go), then everything else, the
+        session last; idempotent."""
         try:
             self._stack.close()
         except Exception:  # noqa: BLE001 - the session's own close failed: nothing left to do
