@@ -6,7 +6,9 @@
 - ``"inspection"`` (``deputies=5``, ``hocbf=False``): the paper's N-deputy inspection;
 - ``"docking-2d"``, ``"docking-3d"``: CWH docking, all four RTA kinds;
 - ``"integrator"`` (``dim=1|2|3``), also ``"integrator-1d"`` … ``"integrator-3d"``:
-  double integrators between walls, all four RTA kinds.
+  double integrators between walls, all four RTA kinds;
+- ``"multirotor"`` (``n_vehicles``, fence, altitude band, keep-outs, speed, separation: plain-data
+  options, docs/zoo.md): point-mass multirotors in NED, the MAVLink bridge's scenario.
 
 A user's scenario registers the same way (``rta.register_scenario``) and is
 then a choice of every command.
