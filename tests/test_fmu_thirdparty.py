@@ -287,7 +287,7 @@ def test_array_and_structural_parameters_are_checked_by_name(fmus):
         FMUPropagator(fmus["ss3"], parameters={"n": 2.5})
     with pytest.raises(FMUError, match="n and m must be between 1 and 8"):  # the FMU's own refusal, in Configuration Mode
         FMUPropagator(fmus["ss3"], parameters={"n": 9})
-    with pytest.raises(FMUVariableError, match="'u\\[1\\]'|no variable named 'u\\[1\\]'"):
+    with pytest.raises(FMUVariableError, match="no variable named 'u\\[1\\]' \\(wanted as input\\)"):
         FMUPropagator(fmus["ss3"], inputs=["u[1]"])  # arrays are named whole
 
 

@@ -3,8 +3,9 @@
 - :func:`build_fmu` compiles ``fmu/<model>`` (``cwh``: Clohessy-Wiltshire
   deputy, FMI 2.0 or 3.0; ``msd``: mass-spring-damper without FMU-state
   support, FMI 2.0) into a cached ``.fmu``.
-- :class:`FMUPropagator` / :class:`FMUPlant` drive an FMI 2.0 or 3.0
-  co-simulation FMU through fmpy, configured by variable names
+- :class:`FMUPropagator` / :class:`FMUPlant` drive any FMI 2.0 or 3.0
+  co-simulation FMU through fmpy, configured by variable names (or by what
+  its ``ModelStructure`` lists)
   (``prop.mode`` is ``"rewind"`` or ``"reinit"``, ``prop.fmi_version``
   ``"2.0"`` or ``"3.0"``, ``prop.rollout_engine`` ``"xla"`` (a rollout is one
   XLA program with an FFI custom call per step) or ``"python"``).
@@ -16,6 +17,12 @@ What lives where (each module one idea; the public names are the ones below):
 - ``model``: the FMU's files and ``modelDescription.xml`` alone, no binary
   loaded: the load checks, and the configuration by names resolved into
   variables by role, the mode and the state setters (how ``x0`` is placed).
+- ``discovery``: the state vector and the inputs from the ``ModelStructure``
+  when they are not named (``FMUPropagator("plant.fmu")``).
+- ``layout``: scalars and FMI 3 arrays as flat float64 vectors (row-major),
+  sizes from structural parameters.
+- ``step_size``: which ``doStep`` sizes the FMU can take (fixed internal
+  step, ``canHandleVariableCommunicationStepSize``, DefaultExperiment).
 - ``bindings``: what differs between FMI 2.0 and 3.0 (loading, raw ctypes
   calls with one signature, function names, logging).
 - ``instance``: one instantiated FMU, its value references and buffers, every
