@@ -189,11 +189,20 @@ def test_velocity_setpoints_tracked_and_logged(vehicle, tmp_path):
     assert np.max(np.abs(log["ad"])) <= link.vehicle.cfg.accel_vertical + 1e-9
 
 
-def test_read_log_refuses_a_foreign_file(tmp_path):
+def test_read_log_refuses_what_it_cannot_vouch_for(tmp_path):
     p = tmp_path / "x.csv"
     p.write_text("a,b\n1,2\n")
     with pytest.raises(ValueError, match="not a sim-vehicle log"):
         read_log(p)
+    header, row = ",".join(LOG_COLUMNS), "0.01,1,2,-3,0,0,0,0,0,0,0,1,HOLD"
+    p.write_text(f"{header}\n{row}\n0.02,1,2\n{row}\n")  # a short row in the middle: never silently dropped
+    with pytest.raises(ValueError, match="line 3 is not a complete log row"):
+        read_log(p)
+    p.write_text(f"{header}\n{row.replace('-3', 'nan')}\n")
+    with pytest.raises(ValueError, match="line 2"):
+        read_log(p)
+    p.write_text(f"{header}\n{row}\n0.02,1,2")  # the last row cut by a kill: left out
+    assert read_log(p)["t"].tolist() == [0.01]
 
 
 def mission_upload(gcs, items, mission_type=fence.MISSION_TYPE_FENCE, target=7):

@@ -57,7 +57,7 @@ The MAVLink side (:mod:`rta_mavlink.vehicle_link`)::
 It speaks MAVLink 2 (pymavlink, ``common`` dialect): HEARTBEAT 1 Hz (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4 or
 _ARDUPILOTMEGA, custom modes as the real autopilot encodes them), LOCAL_POSITION_NED and ATTITUDE at
 ``telemetry_hz``, GLOBAL_POSITION_INT 10 Hz, HOME_POSITION 1 Hz (and on request), SYS_STATUS /
-EXTENDED_SYS_STATE 1 Hz; COMMAND_LONG / COMMAND_INT with COMMAND_ACK (ARM_DISARM, NAV_TAKEOFF, NAV_LAND,
+EXTENDED_SYS_STATE / GPS_RAW_INT 1 Hz; COMMAND_LONG / COMMAND_INT with COMMAND_ACK (ARM_DISARM, NAV_TAKEOFF, NAV_LAND,
 DO_SET_MODE, REQUEST_MESSAGE, SET_MESSAGE_INTERVAL; others UNSUPPORTED), SET_MODE, PARAM_* (a small
 parameter table), TIMESYNC, SET_POSITION_TARGET_LOCAL_NED (target system must be ours or 0), and the
 mission protocol (MISSION_COUNT / REQUEST_INT / ITEM_INT / ACK / REQUEST_LIST / CLEAR_ALL) for every
@@ -72,7 +72,18 @@ The command line (:mod:`rta_mavlink.vehicle_cli`): ``rta-service sim-vehicle --e
 
 Log (CSV, one row per physics step, header first, flushed at least every 0.2 s and on exit):
 ``t,n,e,d,vn,ve,vd,an,ae,ad,yaw,armed,mode`` — ``t`` seconds since the vehicle started, the TRUE state
-(not the telemetry), ``armed`` 0/1, ``mode`` a name from ``MODES``.
+(not the telemetry), ``armed`` 0/1, ``mode`` a name from ``MODES``. ``read_log`` refuses a malformed
+row anywhere but the last (a kill mid-write), which it leaves out.
+
+MAVSDK: the installed ``mavsdk`` 4.x is the native binding (``libcmavsdk.so`` in the wheel, through
+ctypes; no ``mavsdk_server``): ``Mavsdk(Configuration.create_with_component_type(ComponentType.
+GROUND_STATION))``, ``add_any_connection("udpin://127.0.0.1:PORT")`` with the vehicle on
+``udpout:127.0.0.1:PORT``, ``first_autopilot(10.0)``, ``Action(system).arm()/takeoff()``,
+``Offboard(system).set_velocity_ned(VelocityNedYaw(...))`` then ``start()``: tested.
+
+Limits the scenario should respect so that a safe command is never clipped here: the scenario's
+per-axis ``accel_horizontal`` ≤ this norm limit / √2 (3 ≤ 5/√2 by default), ``accel_vertical`` ≤ this
+one (2 ≤ 3), its ``speed_max`` ≤ ``speed_max_horizontal``, and the same ``k_v``.
 
 The scenario the bridge serves (``rta_service.zoo.multirotor``, registered ``"multirotor"``): agents
 ``uav1..uavN``, per agent state ``[n, e, d, vn, ve, vd]``, control ``[an, ae, ad]`` (m/s²); options (plain

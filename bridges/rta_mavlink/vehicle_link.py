@@ -22,7 +22,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from rta_mavlink import fence  # noqa: E402
 from rta_mavlink.sim_vehicle import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,  # noqa: E402
-                                     FORCE_DISARM_MAGIC, SetpointError, SimVehicle, setpoint_from_local_ned)
+                                     FORCE_DISARM_MAGIC, MODES, SetpointError, SimVehicle, setpoint_from_local_ned)
 
 LOG_COLUMNS = ("t", "n", "e", "d", "vn", "ve", "vd", "an", "ae", "ad", "yaw", "armed", "mode")
 LOG_FLUSH_S = 0.2
@@ -404,14 +404,33 @@ class VehicleLink:
 
 
 def read_log(path) -> dict[str, np.ndarray]:
-    """The true-path log as arrays (``mode`` as strings); refuses a file without the expected header."""
+    """The true-path log as arrays (``mode`` as strings).
+
+    Refuses (``ValueError``, naming the line) a file without the header, a row that is not complete and
+    finite, or a mode that is not a vehicle mode; only the LAST row may be cut short (a process killed
+    mid-write), and it is then left out.
+    """
     with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+        text = f.read()
+    rows = list(csv.reader(text.splitlines()))
     if not rows or tuple(rows[0]) != LOG_COLUMNS:
         raise ValueError(f"{path}: not a sim-vehicle log (header {rows[0] if rows else None}, expected {LOG_COLUMNS})")
-    body = [r for r in rows[1:] if len(r) == len(LOG_COLUMNS)]  # a last row cut by a kill is dropped
-    out = {c: np.array([float(r[i]) for r in body]) for i, c in enumerate(LOG_COLUMNS[:-1])}
-    out["mode"] = np.array([r[-1] for r in body])
+    body = rows[1:]
+    if body and not text.endswith("\n"):
+        body = body[:-1]  # the row being written when the process died
+    out = {c: np.empty(len(body)) for c in LOG_COLUMNS[:-1]}
+    modes = []
+    for k, r in enumerate(body):
+        try:
+            vals = [float(v) for v in r[:-1]] if len(r) == len(LOG_COLUMNS) else None
+        except ValueError:
+            vals = None
+        if vals is None or not all(math.isfinite(v) for v in vals) or r[-1] not in MODES:
+            raise ValueError(f"{path}: line {k + 2} is not a complete log row: {r}")
+        for c, v in zip(LOG_COLUMNS[:-1], vals):
+            out[c][k] = v
+        modes.append(r[-1])
+    out["mode"] = np.array(modes)
     return out
 
 
