@@ -212,14 +212,14 @@ register_filter_kind("implicit_simplex", _implicit_simplex, trajectory=True,
                      description="the desired command while its backup trajectory stays safe, else the backup")
 
 # -- the built-in scenarios (the zoo, imported when first built) ------------------------------------------------
-_INSPECTION = {"deputies": 5, "hocbf": False, "margin": None}
+_INSPECTION = {"deputies": 5, "hocbf": False, "margin": None, "a_max": None, "thrust_limit": None}
 register_scenario("inspection", "rta_service.zoo.cwh:inspection", parameters=_INSPECTION, tags=("cwh-fmu",),
                   description="the paper's N-deputy CWH inspection (explicit ASIF)")
 register_scenario("docking-2d", "rta_service.zoo.cwh:docking", fixed={"dim": 2},
                   description="CWH docking in the plane, all four kinds")
 register_scenario("docking-3d", "rta_service.zoo.cwh:docking", fixed={"dim": 3}, tags=("cwh-fmu",),
                   description="CWH docking in 3-D, all four kinds")
-register_scenario("integrator", "rta_service.zoo.integrators:integrator", parameters={"dim": 2},
+register_scenario("integrator", "rta_service.zoo.integrators:integrator", parameters={"dim": 2, "u_max": None},
                   description="double integrators between walls (dim 1-3), all four kinds")
 for _dim in (1, 2, 3):
     register_scenario(f"integrator-{_dim}d", "rta_service.zoo.integrators:integrator", fixed={"dim": _dim},

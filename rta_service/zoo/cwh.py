@@ -139,14 +139,14 @@ def _zoh_bounds(z, dt):
     return a0, a_b, 0.5 * dt**2 * adot_b
 
 
-def _pair_h(zi, zj):
+def _pair_h(zi, zj, a_max=A_MAX):
     """Deputy-pair h: ``sqrt(4·a_max·(‖Δp‖ − 10)) + Δp·Δv/‖Δp‖`` (both deputies brake)."""
     dp, dv = zi[:3] - zj[:3], zi[3:6] - zj[3:6]
     d = jnp.linalg.norm(dp)
-    return sroot(4 * A_MAX * (d - R_COLLIDE)) + dp @ dv / d
+    return sroot(4 * a_max * (d - R_COLLIDE)) + dp @ dv / d
 
 
-def deputy_collision(k: int, alpha) -> rta.Constraint:
+def deputy_collision(k: int, alpha, a_max: float = A_MAX) -> rta.Constraint:
     """``deputy_collision_k``: collision with the k-th next deputy (cyclically), over the
     deputy-first state; its row is this deputy's half of ``ḣ + α(h) ≥ 0`` (see
     :func:`inspection_constraints`)."""
@@ -154,14 +154,14 @@ def deputy_collision(k: int, alpha) -> rta.Constraint:
     lo, hi = 6 * k, 6 * k + 6
 
     def h(x, p):
-        return _pair_h(x[:6], x[lo:hi])
+        return _pair_h(x[:6], x[lo:hi], a_max)
 
     def phi(x, p):
         return jnp.linalg.norm(x[:3] - x[lo : lo + 3]) - R_COLLIDE
 
     def row(x, p):
         zi, zj = x[:6], x[lo:hi]
-        val, gi = jax.value_and_grad(_pair_h)(zi, zj)  # own block's gradient only
+        val, gi = jax.value_and_grad(_pair_h)(zi, zj, a_max)  # own block's gradient only
         return gi[3:6] / MASS, -(gi @ (A1j @ zi) + 0.5 * alpha(val))
 
     return rta.Constraint(f"deputy_collision_{k}", h, alpha=alpha, phi=phi, row=row)
@@ -194,7 +194,7 @@ def velocity_limit(k: int, alpha, margin: float = SAMPLING_MARGIN, dt: float = 1
 
 
 def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING_MARGIN,
-                           dt: float = 1.0) -> list[rta.Constraint]:
+                           dt: float = 1.0, a_max: float = A_MAX) -> list[rta.Constraint]:
     """The ten (for N = 5) constraints of one deputy, over the reordered full state.
 
     h and φ are the reference forms of the table (``margin`` > 0 tightens them by a constant;
@@ -216,7 +216,7 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
     def chief(x, p):
         z = x
         r = jnp.linalg.norm(z[:3])
-        return sroot(2 * A_MAX * (r - R_COLLIDE - 20 * margin)) + z[:3] @ z[3:6] / r
+        return sroot(2 * a_max * (r - R_COLLIDE - 20 * margin)) + z[:3] @ z[3:6] / r
 
     def chief_phi(x, p):
         return jnp.linalg.norm(x[:3]) - R_COLLIDE
@@ -226,7 +226,7 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
     else:
         cs = [rta.Constraint("chief_collision", chief, alpha=(0.01, 0.001), phi=chief_phi)]
 
-    cs += [deputy_collision(k, dep_alpha) for k in range(1, N)]  # the k-th next deputy (cyclically)
+    cs += [deputy_collision(k, dep_alpha, a_max) for k in range(1, N)]  # the k-th next deputy (cyclically)
 
     def speed(x, p):
         z = x
@@ -256,7 +256,7 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
         z = x
         # distance to the rotating cone and its rate (the cone turns with θ̇ = −n)
         d, d_dot = cone_distance_and_rate(z[:3], z[3:6], z[-1], -MEAN_MOTION)
-        return sroot(2 * A_MAX * (d - 200 * margin)) + d_dot
+        return sroot(2 * a_max * (d - 200 * margin)) + d_dot
 
     def sun_phi(x, p):
         z = x
@@ -268,9 +268,20 @@ def inspection_constraints(N: int, hocbf: bool = False, margin: float = SAMPLING
 
 
 def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 2000,
-               margin: float = SAMPLING_MARGIN) -> Scenario:
-    """The paper's multi-deputy inspection (explicit ASIF, one filter per deputy)."""
+               margin: float = SAMPLING_MARGIN, a_max: float | None = None,
+               thrust_limit: float | None = None) -> Scenario:
+    """The paper's multi-deputy inspection (explicit ASIF, one filter per deputy).
+
+    ``a_max`` (default :data:`A_MAX`, derived from the thrust limit) is the braking acceleration the
+    constraints assume; ``thrust_limit`` (default :data:`U_MAX`) the actuator's bound, applied to the
+    system, the brake and the primary, while the constraints keep their ``a_max``. Either one changed alone
+    is a user changing a bound without re-deriving the constraints: ``rta-service check`` finds it.
+    """
     N = int(deputies)
+    a_max = A_MAX if a_max is None else float(a_max)
+    u_lim = U_MAX if thrust_limit is None else float(thrust_limit)
+    if not (np.isfinite(a_max) and a_max > 0 and np.isfinite(u_lim) and u_lim > 0):
+        raise ValueError(f"inspection: a_max and thrust_limit must be positive numbers, got {a_max!r}, {u_lim!r}")
     n_full = 6 * N + 1
     A1, B1 = cwh_matrices(3)
     A = scipy.linalg.block_diag(*([A1] * N), np.zeros((1, 1)))
@@ -300,9 +311,9 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
         return jnp.concatenate([blocks.ravel(), jnp.full(1, -MEAN_MOTION)])
 
     system = rta.ControlAffineSystem(
-        f=drift, g=lambda x, p: Gj, u_min=-U_MAX, u_max=U_MAX, params=params[0], n=n_full
+        f=drift, g=lambda x, p: Gj, u_min=-u_lim, u_max=u_lim, params=params[0], n=n_full
     )
-    constraints = inspection_constraints(N, hocbf, margin, dt=1.0)
+    constraints = inspection_constraints(N, hocbf, margin, dt=1.0, a_max=a_max)
 
     # Used only when the QP is infeasible (the constraints are invariant one at a time, not
     # jointly): stop relative to the chief, cancelling the CWH drift of the own block.
@@ -310,7 +321,7 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
 
     def brake(x, p):
         z = x
-        return jnp.clip(MASS * (-A21 @ z[:3] - A22 @ z[3:6] - 0.1 * z[3:6]), -U_MAX, U_MAX)
+        return jnp.clip(MASS * (-A21 @ z[:3] - A22 @ z[3:6] - 0.1 * z[3:6]), -u_lim, u_lim)
 
     # Joint infeasibility comes from deputy pairs (e.g. a deputy squeezed between two others):
     # the fallback keeps every chief/sun/speed/velocity row hard and makes only the deputy rows
@@ -343,7 +354,7 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
         side = xp.stack([xp.cos(th), xp.sin(th), 0.0 * th])
         target = xp.concatenate([-r0[:, None] * side[None, :], xp.zeros((N, 3))], axis=1)
         target = xp.where(t < T_SWITCH, 0.0 * target, target)
-        return xp.clip(-(X - target) @ K.T, -U_MAX, U_MAX)
+        return xp.clip(-(X - target) @ K.T, -u_lim, u_lim)
 
     def sampler(rng, count):
         # positions uniform in the ball ‖p‖ ≤ r_max (a_max, hence every h, is derived for r ≤ r_max)
@@ -359,7 +370,7 @@ def inspection(deputies: int = 5, hocbf: bool = False, x0=None, steps: int = 200
         name="inspection", agents=agents, state_dim=n_full, control_dim=3,
         agent_slices={a: slice(6 * i, 6 * i + 6) for i, a in enumerate(agents)}, shared_slice=slice(6 * N, 6 * N + 1),
         dt=1.0, x0=x0, A=A, B=B, c=c, primary_fn=primary, filter_factory=factory, agent_params=params,
-        steps=steps, kinds=("explicit_asif",), options={"deputies": N, "hocbf": hocbf, "margin": margin}, sampler=sampler,
+        steps=steps, kinds=("explicit_asif",), options={"deputies": N, "hocbf": hocbf, "margin": margin, "a_max": a_max, "thrust_limit": u_lim}, sampler=sampler,
         state_names=[n for names, _ in blocks for n in names] + ["theta_sun"],
         state_units=[u for _, units in blocks for u in units] + ["rad"],
         control_names=["Fx", "Fy", "Fz"], control_units=["N"] * 3,

@@ -20,10 +20,10 @@ A_BRAKE = 0.5 * U_MAX  # braking deceleration assumed by the explicit h (margin 
 MARGIN = 0.01  # [m] the explicit h keeps this far from the wall: absorbs the zero-order-hold sampling error
 
 
-def double_integrator(dim: int) -> rta.LinearSystem:
+def double_integrator(dim: int, u_max: float = U_MAX) -> rta.LinearSystem:
     A = np.block([[np.zeros((dim, dim)), np.eye(dim)], [np.zeros((dim, 2 * dim))]])
     B = np.vstack([np.zeros((dim, dim)), np.eye(dim)])
-    return rta.LinearSystem(A, B, u_min=-U_MAX, u_max=U_MAX)
+    return rta.LinearSystem(A, B, u_min=-u_max, u_max=u_max)
 
 
 def wall(dim: int, k: int, s: float):
@@ -50,14 +50,20 @@ def wall_constraints(dim: int):
     return explicit, implicit
 
 
-def integrator(dim: int = 1, steps: int = 200, x0=None) -> Scenario:
-    system = double_integrator(dim)
+def integrator(dim: int = 1, steps: int = 200, x0=None, u_max: float | None = None) -> Scenario:
+    """``u_max`` (default :data:`U_MAX`): the actuator bound of the system, the brake and the primary; the explicit
+    h keeps its braking deceleration :data:`A_BRAKE` (derived for the default), so a smaller ``u_max`` is a bound
+    changed without re-deriving h (``rta-service check`` finds it below ``u_max = A_BRAKE``)."""
+    u_lim = U_MAX if u_max is None else float(u_max)
+    if not (np.isfinite(u_lim) and u_lim > 0):
+        raise ValueError(f"integrator: u_max must be a positive number, got {u_max!r}")
+    system = double_integrator(dim, u_lim)
     explicit, implicit = wall_constraints(dim)
-    backup = rta.BackupController.stateless(lambda x, p: jnp.clip(-4.0 * x[dim:], -U_MAX, U_MAX), name="brake")
+    backup = rta.BackupController.stateless(lambda x, p: jnp.clip(-4.0 * x[dim:], -u_lim, u_lim), name="brake")
     target = np.array([8.0, -8.0, 8.0][:dim])  # beyond the walls: the primary is unsafe
 
     def primary(xp, x, t):
-        return xp.clip(-1.0 * (x[:dim] - target) - 1.0 * x[dim:], -U_MAX, U_MAX)[None, :]
+        return xp.clip(-1.0 * (x[:dim] - target) - 1.0 * x[dim:], -u_lim, u_lim)[None, :]
 
     def sampler(rng, count):
         return np.concatenate([rng.uniform(-WALL, WALL, (count, dim)), rng.uniform(-3, 3, (count, dim))], axis=1)
