@@ -7,7 +7,14 @@ request each), the same with the echo queryable (overhead ratio), and
 throughput with many agents (pipelined requests to a many-agent service).
 Prints one JSON object. Targets: p50 <= 0.4 ms, p99 <= 1.5 ms, overhead <= 2x.
 
+Audit A/B (docs/audit.md): the same scenario served twice, with and without ``--audit-log``,
+measured in interleaved rounds (the order alternating), medians over the rounds: the round trip
+over Zenoh and, in this process, a ``ServiceHost``'s own time per request (``handle_filter``,
+with the writer thread running beside it). Target: the audit costs <= 10 % of the service's
+time per request.
+
     python bench/service_latency.py [--scenario inspection] [--n 3000]
+    python bench/service_latency.py --audit-only [--rounds 10] [--n 3000]
 """
 
 from __future__ import annotations
@@ -92,6 +99,149 @@ def paced(fn, n: int, period: float) -> list[float]:
     return lat
 
 
+def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: str) -> dict:
+    """A ServiceHost's time per request with the audit log on and off (same process, interleaved)."""
+    from rta_service.service import protocol as P
+    from rta_service.service.config import ServiceConfig
+    from rta_service.service.host import ServiceHost
+    from rta_service.service.scenario import load_scenario as load
+
+    sc = load(spec, options)
+    hosts = {}
+    for mode in ("off", "on"):
+        cfg = ServiceConfig(scenario=spec, scenario_options=dict(options), agents=[list(sc.agents)[0]])  # one agent: one build
+        if mode == "on":
+            cfg.audit.path = os.path.join(tmpdir, "inprocess-audit.log")
+        hosts[mode] = h = ServiceHost(sc, cfg)
+        h.warmup()
+        h.start()
+    agent = list(sc.agents)[0]
+    x = np.asarray(sc.initial_state(), dtype=np.float64)
+    u = np.asarray(sc.primary(agent, x, 0.0), dtype=np.float64) if hasattr(sc, "primary") else np.zeros(sc.control_dim)
+    dt = float(sc.dt)
+    seq = {"off": 0, "on": 0}
+    wall = {"off": [], "on": []}
+    cpu = {"off": [], "on": []}  # the process's CPU time (every thread: the writer's encoding and writes too)
+    for r in range(rounds):
+        for mode in (("off", "on") if r % 2 == 0 else ("on", "off")):
+            h = hosts[mode]
+            bodies = []
+            for _ in range(n):
+                seq[mode] += 1
+                bodies.append(P.encode_filter_request(seq[mode], seq[mode] * dt, x, u, dt))
+            c0, t0 = time.process_time(), time.perf_counter()
+            for b in bodies:
+                ok, _, _ = h.handle_filter(agent, b, None)
+                assert ok
+            t1 = time.perf_counter()
+            if mode == "on":  # the round's records written before the round ends: their CPU is this round's
+                end = time.monotonic() + 10
+                while h.status()["audit"]["records_written"] < seq["on"] and time.monotonic() < end:
+                    time.sleep(0.002)
+            cpu[mode].append((time.process_time() - c0) / n * 1e6)
+            wall[mode].append((t1 - t0) / n * 1e6)
+    written = hosts["on"].status()["audit"]
+    for h in hosts.values():
+        h.stop()
+    med = {k: {m: float(np.median(v[m])) for m in v} for k, v in (("wall", wall), ("cpu", cpu))}
+    frac = {k: (med[k]["on"] - med[k]["off"]) / med[k]["off"] for k in med}
+    return {"rounds": rounds, "requests_per_round": n,
+            "cpu_off_us_per_request": round(med["cpu"]["off"], 2), "cpu_on_us_per_request": round(med["cpu"]["on"], 2),
+            "cpu_overhead_fraction": round(frac["cpu"], 4),
+            "wall_off_us_per_request": round(med["wall"]["off"], 2), "wall_on_us_per_request": round(med["wall"]["on"], 2),
+            "wall_overhead_fraction": round(frac["wall"], 4),
+            "rounds_cpu_off_us": [round(v, 1) for v in cpu["off"]], "rounds_cpu_on_us": [round(v, 1) for v in cpu["on"]],
+            "records_written": written["records_written"], "dropped": written["dropped"],
+            "record_costs": record_costs(hosts["on"], agent, x, u, dt, tmpdir),
+            "target_le_10pct": frac["cpu"] <= 0.10}
+
+
+def record_costs(host, agent, x, u, dt, tmpdir: str, n: int = 5000) -> dict:
+    """The audit's own CPU cost per record, apart: the deciding thread's put, and the writer's encode + write."""
+    from rta_service.service import audit_format as AF
+    from rta_service.service.audit import AuditLog
+    from rta_service.service.config import AuditSettings
+
+    reply = host.decide(host.agents[agent], 1, x, u, dt)
+    log = AuditLog(AuditSettings(path=os.path.join(tmpdir, "costs.log"), flush_records=10**4), {"bench": True})
+    puts, writes = [], []
+    for _ in range(5):
+        recs = [(AF.DECIDE, AF.OP_FILTER, agent, i, i * dt, x.copy(), u.copy(), dt, reply, None, None, time.time())
+                for i in range(n)]
+        t0 = time.process_time()  # CPU time: what the audit takes from the deciding threads' share
+        for rec in recs:
+            log.put(rec)
+        t1 = time.process_time()
+        log._write_pending()  # what the writer thread does with them (not started here)
+        t2 = time.process_time()
+        puts.append((t1 - t0) / n * 1e9)
+        writes.append((t2 - t1) / n * 1e6)
+    size = os.path.getsize(log.path)
+    log.close()
+    return {"put_ns_per_record": round(float(np.median(puts)), 1),
+            "writer_us_per_record": round(float(np.median(writes)), 2),
+            "bytes_per_record": round(size / (5 * n), 1)}
+
+
+def audit_ab_zenoh(c, spec: str, cfg_path: str, n: int, rounds: int, tmpdir: str) -> dict:
+    """Round trips to two services of the same scenario, audit on and off, interleaved rounds."""
+    from rta_service.service.client import RTAClient
+    from rta_service.service.scenario import load_scenario as load
+
+    sc = load(spec, {"n_agents": 5} if ":" in spec else {})
+    ports = {"off": free_port(), "on": free_port()}
+    log_path = os.path.join(tmpdir, "zenoh-audit.log")
+    procs = {m: start(["-m", "rta_service.cli", "serve", "--config", cfg_path, "--service-name", f"audit{m}",
+                       "--listen", f"tcp/127.0.0.1:{ports[m]}"] + (["--audit-log", log_path] if m == "on" else []))
+             for m in ("off", "on")}
+    try:
+        for p in procs.values():
+            wait_ready(p)
+        session_client = RTAClient(connect=[f"tcp/127.0.0.1:{ports['off']}", f"tcp/127.0.0.1:{ports['on']}"], timeout=2.0) \
+            if c is None else c
+        clients = {m: RTAClient(session=session_client.session, service=f"audit{m}", timeout=2.0) for m in procs}
+        for cl in clients.values():
+            cl.wait_ready(60)
+        agent = list(sc.agents)[0]
+        x = np.asarray(sc.initial_state(), dtype=np.float64)
+        u = np.asarray(sc.primary(agent, x, 0.0), dtype=np.float64) if hasattr(sc, "primary") else np.zeros(sc.control_dim)
+        dt = float(sc.dt)
+        seq = {"off": 0, "on": 0}
+
+        def make(mode):
+            def one(k):
+                seq[mode] += 1
+                clients[mode].filter(agent, x, u, dt, t=seq[mode] * dt, seq=seq[mode])
+            return one
+
+        calls = {m: make(m) for m in procs}
+        for m in procs:
+            paced(calls[m], 200, 0.001)
+        p50 = {"off": [], "on": []}
+        for r in range(rounds):
+            for mode in (("off", "on") if r % 2 == 0 else ("on", "off")):
+                p50[mode].append(float(np.percentile(paced(calls[mode], n, 0.001), 50)) * 1e6)
+        service = {m: clients[m].status()["counters"][agent]["latency_us"]["p50"] for m in procs}
+        audit = clients["on"].status()["audit"]
+        if c is None:
+            session_client.close()
+    finally:
+        for p in procs.values():
+            p.send_signal(signal.SIGTERM)
+        for p in procs.values():
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    off, on = float(np.median(p50["off"])), float(np.median(p50["on"]))
+    return {"rounds": rounds, "requests_per_round": n, "rate_hz": 1000, "rtt_p50_off_us": round(off, 1),
+            "rtt_p50_on_us": round(on, 1), "rtt_overhead_us": round(on - off, 1),
+            "rtt_overhead_fraction": round((on - off) / off, 4),
+            "service_side_p50_off_us": service["off"], "service_side_p50_on_us": service["on"],
+            "rounds_off_us": [round(v, 1) for v in p50["off"]], "rounds_on_us": [round(v, 1) for v in p50["on"]],
+            "records_written": audit["records_written"], "dropped": audit["dropped"]}
+
+
 def load_scenario(name):
     from rta_service.service.scenario import load_scenario as load
 
@@ -109,6 +259,8 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=600, help="steps of 5 deputies")
     ap.add_argument("--many", type=int, default=64, help="agents in the throughput test")
     ap.add_argument("--inflight", type=int, default=16)
+    ap.add_argument("--rounds", type=int, default=10, help="interleaved rounds of the audit A/B")
+    ap.add_argument("--audit-only", dest="audit_only", action="store_true", help="run only the audit A/B")
     ap.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--echo-size", type=int, default=300, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -140,6 +292,16 @@ def main() -> int:
         main_cfg = cfg_file(f"[scenario]\nfactory = '{spec}'\noptions = {{ n_agents = 5 }}\n")
     else:
         main_cfg = cfg_file(f"[scenario]\nname = '{spec}'\n")
+    if a.audit_only:
+        with tempfile.TemporaryDirectory() as tmpdir:
+            out = {"scenario": getattr(sc, "name", spec), "scenario_spec": spec, "cpu_count": os.cpu_count(),
+                   "load_average": os.getloadavg(),
+                   "audit_ab_inprocess": audit_ab_inprocess(spec, {"n_agents": 5} if ":" in spec else {}, a.n // a.rounds,
+                                                            a.rounds, tmpdir),
+                   "audit_ab_zenoh": audit_ab_zenoh(None, spec, main_cfg, a.n // a.rounds, a.rounds, tmpdir)}
+        os.unlink(main_cfg)
+        print(json.dumps(out, indent=2))
+        return 0
     many_cfg = cfg_file(f"[scenario]\nfactory = 'rta_service.service.demo:make_scenario'\noptions = {{ n_agents = {a.many} }}\n"
                         f"[filter]\nkind = 'demo'\n[service]\nname = 'many'\n")
     sport, eport, mport = free_port(), free_port(), free_port()
@@ -240,6 +402,11 @@ def main() -> int:
               "p99_le_1.5ms": out["filter_1khz_one_deputy"]["p99_ms"] <= 1.5,
               "overhead_le_2x": out["overhead_ratio_p50"] <= 2.0}
         out["targets_met"] = tg
+        with tempfile.TemporaryDirectory() as tmpdir:
+            out["audit_ab_inprocess"] = audit_ab_inprocess(spec, {"n_agents": 5} if ":" in spec else {}, a.n // a.rounds,
+                                                           a.rounds, tmpdir)
+            out["audit_ab_zenoh"] = audit_ab_zenoh(c, spec, main_cfg, a.n // a.rounds, a.rounds, tmpdir)
+        tg["audit_le_10pct"] = out["audit_ab_inprocess"]["target_le_10pct"]
         live.undeclare()
     finally:
         for cl in clients:

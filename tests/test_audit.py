@@ -145,15 +145,12 @@ def test_replay_reports_every_decision_identical(audited_run, capsys):
 
 def _rewrite_record(src: str, dst: str, record: int, change) -> None:
     """Copy an audit file with one record changed and its frame's CRC recomputed (a valid log that lies)."""
-    data = open(src, "rb").read()
-    frames, cut = F.read_frames(data, src)
-    assert cut is None
-    out = b""
-    for fr in frames:
-        for r in fr.get("records", []):
-            if r["record"] == record:
-                change(r)
-        out += F.frame(fr)
+    lf = F.read_log(src)
+    assert lf.truncated_at is None
+    for r in lf.records:
+        if r["record"] == record:
+            change(r)
+    out = F.frame(lf.header) + F.frame(F.block(lf.records, instance=lf.records[0]["instance"]))
     open(dst, "wb").write(out)
 
 

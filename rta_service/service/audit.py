@@ -36,6 +36,7 @@ import uuid
 from typing import Any, Callable
 
 from rta_service.service import audit_format as F
+from rta_service.service.audit_format import f64_bytes
 from rta_service.service.config import AuditSettings, ConfigError
 
 log = logging.getLogger("rta_service.service")
@@ -188,9 +189,11 @@ class AuditLog:
         except Exception:  # noqa: BLE001
             instance, replica = None, None
         first = self._record_no
-        body = [self._encode(r, first + i, instance, replica) for i, r in enumerate(recs)]
+        names: dict[tuple, int] = {}
+        body = [self._encode(r, first + i, names) for i, r in enumerate(recs)]
         self._record_no += len(recs)
-        block = F.frame({"kind": "block", "records": body, "dropped": drops})
+        block = F.frame({"kind": "block", "records": body, "names": [list(k) for k in names],
+                         "instance": instance, "replica": replica, "dropped": drops})
         if not self._write(block, instance, replica, first):
             lost = collections.Counter(r[2] for r in recs)
             lost.update(drops)  # the drops this block was to report are reported by the next one
@@ -199,25 +202,19 @@ class AuditLog:
         self.written += len(recs)
 
     @staticmethod
-    def _encode(r: Record, n: int, instance, replica) -> dict:
+    def _encode(r: Record, n: int, names: dict[tuple, int]) -> tuple:
+        """A queued record as its wire array (audit_format.FIELDS order; vectors as float64 bytes)."""
         kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at = r
-        d = {"kind": kind, "record": n, "op": op, "agent": agent, "seq": seq, "t": t, "at": at,
-             "x": None if x is None else x.tolist(), "u_des": None if u_des is None else u_des.tolist(), "dt": dt,
-             "instance": instance, "replica": replica}
-        if reply is not None:
-            d["u"] = reply["u"]
-            d["values"] = reply["values"]
-            d["active"] = reply["active"]
-            d["status"] = reply["status"]
-            d["fallback"] = reply["fallback"]
-            d["intervening"] = reply["intervening"]
-            d["latency_us"] = reply["latency_us"]
-            if "stale" in reply:
-                d["stale"] = reply["stale"]
-        if code is not None:
-            d["code"] = code
-            d["message"] = message
-        return d
+        head = (kind, n, op, agent, seq, t, at, dt, f64_bytes(x), f64_bytes(u_des))
+        if reply is None:
+            return head + (None, None, None, None, None, None, None, None, code, message)
+        vals = reply["values"]
+        keys = tuple(vals)
+        i = names.get(keys)
+        if i is None:
+            i = names[keys] = len(names)
+        return head + (f64_bytes(reply["u"]), (i, f64_bytes(list(vals.values()))), reply["active"], reply["status"],
+                       reply["fallback"], reply["intervening"], reply["latency_us"], reply.get("stale"), code, message)
 
     # ------------------------------------------------------------------ files
     def _header_frame(self, first_record: int, instance=None, replica=None) -> bytes:
