@@ -171,6 +171,10 @@ def test_statespace_arrays_and_structural_sizes(fmus):
         assert p.setter_names == ["x0"] and p.mode == "reinit"
         np.testing.assert_array_equal(p.get(["A"]), SS_A.ravel())  # row-major, as written
         np.testing.assert_array_equal(p.get(["B"]), SS_B.ravel())
+        x1 = p.step([0.5, 0.8, -0.3], [0.2, -0.1], 0.2)  # reinit mode: the instance is left after the step
+        np.testing.assert_allclose(p.get(["der(x)"]), SS_A @ x1 + SS_B @ [0.2, -0.1], atol=1e-12)  # never configured
+        with pytest.raises(FMUVariableError, match="'n' has type UInt64"):
+            p.get(["n"])
         K = jnp.asarray([[0.0, 1.0, 0.5], [0.0, 0.5, 0.2]])
         back = rta.BackupController.stateless(lambda x, q: jnp.clip(-K @ x, -1.0, 1.0), name="lag-brake")
         x0 = np.array([0.5, 0.8, -0.3])
@@ -306,6 +310,15 @@ def test_a_step_below_the_fixed_internal_step_is_refused(fmus):
         with FMUPlant(fmus["osc3"], parameters=OSC, x0=x0, step_size=0.004) as q:
             with pytest.raises(FMUStepSizeError):  # a substep (step_size=) is a doStep too
                 q.advance([1.0], 0.02)
+    # in a filter the refusal is a failed FMU trajectory: the decision falls back to the JAX model
+    case = _osc_case(fmus["osc3"])
+    with FMUPropagator(fmus["osc3"], parameters=OSC) as prop:
+        f = rta.ImplicitASIF(case["system"], [rta.Constraint("wall", case["wall"])],
+                             rta.BackupController.stateless(case["brake"], name="brake"), backup_window=10,
+                             propagator=prop)
+        r = f.filter(x0, [1.0], 0.005)
+        assert r.trajectory == "model_fallback" and isinstance(f.last_propagator_error, FMUStepSizeError)
+        assert f.filter(x0, [1.0], 0.1).trajectory == "external"
     # what the refusal prevents: the FMU says OK and does not move
     with FMUPropagator(fmus["osc3"], parameters=OSC, step_check="off") as off:
         np.testing.assert_array_equal(off.step(x0, [1.0], 0.005), x0)

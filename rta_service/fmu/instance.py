@@ -172,7 +172,7 @@ class FMUInstance:
             return
         model = self.model
         vs = [model.by_name[n] for n in values]
-        flat = [flat_value(n, values[n], model.shapes.get(n, ()), self.label) for n in values]
+        flat = [flat_value(n, values[n], model.shape(v), self.label) for n, v in zip(values, vs)]
         val = np.concatenate(flat) if len(flat) > 1 else flat[0]
         vr = vr_array(vs, val.size)
         self.check(self.api.SET, self.f_set(self.comp, vr, len(vs), val.ctypes.data_as(_c_double_p)))

@@ -189,15 +189,23 @@ class ResolvedModel:
     def setter_names(self) -> list[str]:
         return [s.name for s in self.setters]
 
+    def shape(self, v) -> tuple:
+        """``v``'s shape with the configured structural parameter values (any variable of the description)."""
+        known = self.shapes.get(v.name)
+        if known is not None:
+            return known
+        by_vr = {u.valueReference: u for u in self.description.modelVariables}
+        return shape_of(v, {n: val for n, (_, val) in self.structural.items()}, by_vr, self.model_identifier)
+
     def size(self, v) -> int:
-        return size_of(self.shapes.get(v.name, ()))
+        return size_of(self.shape(v))
 
     def count(self, vs) -> int:
         """The number of values of the variables ``vs`` (array elements counted)."""
         return sum(self.size(v) for v in vs)
 
     def element_names(self, vs) -> list[str]:
-        return [e for v in vs for e in element_names(v.name, self.shapes.get(v.name, ()))]
+        return [e for v in vs for e in element_names(v.name, self.shape(v))]
 
     @property
     def state_names(self) -> list[str]:

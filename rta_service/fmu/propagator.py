@@ -492,13 +492,16 @@ class FMUPropagator:
         return dict(zip(self.output_names, self._instance.read_outputs()))
 
     def get(self, names: Sequence[str]) -> np.ndarray:
-        """Read any Real (FMI 2) or Float64 (FMI 3) scalar variables by name."""
+        """Read any Real (FMI 2) or Float64 (FMI 3) variables by name (arrays flattened row-major, concatenated)."""
         self._ensure_open()
         vs = []
+        real = self._model.binding.real_type
         for nme in names:
             v = self._model.by_name.get(nme)
             if v is None:
                 raise FMUVariableError(f"no variable named {nme!r}. Available: {describe_variables(self.model_description)}")
+            if v.type != real:
+                raise FMUVariableError(f"{self.path.name}: {nme!r} has type {v.type}; get() reads {real} variables")
             vs.append(v)
         return self._instance.get_values(vs)
 
