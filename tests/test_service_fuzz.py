@@ -266,6 +266,7 @@ def valid_steps() -> list[list[tuple]]:
     agent1 walks into the wall (interventions, then the demo filter's latch), agent2 speaks msgpack and
     asks for strict JSON, agent1 retries a request now and then (the cached reply), agent3 streams."""
     x = SC.initial_state()
+    x[SC.agent_slices[STREAMER]] = [9.0, 0.0]  # the streamer's own part, the same in every state it sends
     steps = [[("put", _key(a, "state"), P.dumps({"v": 1, "t": FLOOR_T, "x": x.tolist()}), P.JSON) for a in AGENTS]]
     for k in range(N_STEPS):
         seq, t = FLOOR_SEQ + k, FLOOR_T + 0.05 * k
