@@ -16,6 +16,7 @@ import sys
 _COMMAND_MODULES = [
     "rta_service.example",
     "rta_service.sim.cli",
+    "rta_service.analysis.cli",
     "rta_service.service.cli",
     "rta_service.service.health",
     "rta_service.fmu.cli",
