@@ -29,6 +29,7 @@ from rta_service.propagators import (
     Trajectory,
 )
 from rta_service.system import ControlAffineSystem, LinearSystem
+from rta_service.analysis import CheckReport, check, safe_command
 from rta_service.registry import (
     FilterRecipe,
     filter_kinds,
@@ -41,6 +42,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BackupController",
+    "CheckReport",
     "Cascade",
     "Constraint",
     "ControlAffineSystem",
@@ -67,6 +69,8 @@ __all__ = [
     "filter_kinds",
     "register_filter_kind",
     "register_scenario",
+    "safe_command",
     "scenario_names",
     "status",
+    "check",
 ]
