@@ -446,3 +446,49 @@ def test_fmu_build_of_a_folder_that_is_not_a_model_says_the_layout(tmp_path, cap
     assert main(["fmu", "build", "--model", str(osc), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "has no FMI 2.0 build" in err and "--fmi-version 3.0" in err and "fmi_version=" not in err
+
+
+# ------------------------------------------- discovery on model descriptions alone
+def _resolve_xml(tmp_path, text, **config):
+    from rta_service.fmu import model as fm
+
+    path = tmp_path / "modelDescription.xml"
+    path.write_text(text)
+    md = fm.read_description(path)
+    return fm.resolve(md, fm.binding_for(md, path), "vendor.fmu", **config)
+
+
+FMI2_HEAD = """<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="2.0" modelName="v" guid="{00000000-0000-4000-8000-00000000000b}">
+  <CoSimulation modelIdentifier="v" canGetAndSetFMUstate="true"/>
+  <ModelVariables>
+    <ScalarVariable name="h" valueReference="1" causality="output" variability="continuous" initial="exact"><Real start="1"/></ScalarVariable>
+    <ScalarVariable name="der(h)" valueReference="2" causality="local" variability="continuous"><Real {DER}/></ScalarVariable>
+    <ScalarVariable name="q_in" valueReference="3" causality="input" variability="continuous"><Real start="0"/></ScalarVariable>
+    <ScalarVariable name="q_in_alias" valueReference="3" causality="input" variability="continuous"><Real start="0"/></ScalarVariable>
+    <ScalarVariable name="valve" valueReference="4" causality="input" variability="discrete"><Boolean start="false"/></ScalarVariable>
+  </ModelVariables>
+  <ModelStructure>
+    <Outputs><Unknown index="1"/></Outputs>
+    {DERIVATIVES}
+  </ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def test_discovery_reads_the_derivatives_and_skips_aliases_and_other_types(tmp_path):
+    ok = FMI2_HEAD.replace("{DER}", 'derivative="1"').replace("{DERIVATIVES}", '<Derivatives><Unknown index="2"/></Derivatives>')
+    m = _resolve_xml(tmp_path, ok)
+    assert (m.state_names, m.input_names, m.setter_names, m.discovered) == (["h"], ["q_in"], ["h"], ("state", "inputs"))
+    none = FMI2_HEAD.replace("{DER}", 'derivative="1"').replace("{DERIVATIVES}", "")
+    with pytest.raises(FMUVariableError, match="lists no continuous-state derivatives \\(<Derivatives>\\).*outputs are: h"):
+        _resolve_xml(tmp_path, none)
+    assert _resolve_xml(tmp_path, none, state=["h"]).state_names == ["h"]  # named: fine
+    unnamed = FMI2_HEAD.replace("{DER}", "").replace("{DERIVATIVES}", '<Derivatives><Unknown index="2"/></Derivatives>')
+    with pytest.raises(FMUVariableError, match="the derivative 'der\\(h\\)' listed in the ModelStructure has no derivative="):
+        _resolve_xml(tmp_path, unnamed)
+    no_inputs = ok.replace('causality="input" variability="continuous"><Real start="0"/>',
+                           'causality="local" variability="continuous"><Real/>')
+    with pytest.raises(FMUVariableError, match="cannot discover the inputs: the FMU has no Real input variable "
+                                               "\\(inputs of other types: valve\\).*inputs=\\[...\\]"):
+        _resolve_xml(tmp_path, no_inputs)
