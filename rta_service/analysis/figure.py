@@ -58,11 +58,17 @@ def write_slice_figure(path: Path, filt, report, *, target: str | None = None, a
     low, high = report.coverage["region"]["low"], report.coverage["region"]["high"]
     xi, xj, m, b, mem = slice_values(targets, k, base, i, j, low[i], high[i], low[j], high[j], size)
     shown = np.where(mem & np.isfinite(m), m, np.nan)
-    lim = np.nanmax(np.abs(shown)) if np.any(np.isfinite(shown)) else 1.0
+    finite = shown[np.isfinite(shown)]
+    # negative margins in full, positive ones up to their 95th percentile (the barrier rows grow without bound
+    # near a wall, which would wash the rest out)
+    top = float(np.percentile(finite, 95)) if finite.size else 1.0
+    bottom = float(finite.min()) if finite.size else -1.0
+    norm = matplotlib.colors.TwoSlopeNorm(vmin=min(bottom, -1e-3 * max(top, 1e-12)), vcenter=0.0,
+                                          vmax=max(top, 1e-12))
     fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=100)
     ax.pcolormesh(xi, xj, np.where(mem, np.nan, 0.0), cmap="Greys", vmin=-1, vmax=3, shading="auto")
-    im = ax.pcolormesh(xi, xj, shown, cmap="RdBu", vmin=-lim, vmax=lim, shading="auto")
-    fig.colorbar(im, ax=ax, label=f"margin of {target}: max over the control box (< 0: not invariant)")
+    im = ax.pcolormesh(xi, xj, shown, cmap="RdBu", norm=norm, shading="auto")
+    fig.colorbar(im, ax=ax, extend="max", label=f"margin of {target} (< 0: not invariant)")
     if np.any(np.isfinite(shown)) and np.nanmin(shown) < 0 < np.nanmax(shown):
         ax.contour(xi, xj, shown, levels=[0.0], colors="k", linewidths=1.2)
     if np.all(np.isfinite(b)) and b.min() < 0 < b.max():
@@ -75,8 +81,8 @@ def write_slice_figure(path: Path, filt, report, *, target: str | None = None, a
     names_x = labels or [f"x[{n}]" for n in range(len(base))]
     ax.set_xlabel(names_x[i])
     ax.set_ylabel(names_x[j])
-    ax.set_title(f"{report.verdict.split(':')[0]}: {target} (grey: outside the states checked; "
-                 f"dashed: its boundary; x: counterexamples)", fontsize=8)
+    ax.set_title(f"{report.verdict.split(':')[0]}: {target}\n(grey: not a state the filter must handle; "
+                 f"dashed: h = 0; solid: margin = 0; x: counterexamples)", fontsize=8)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
