@@ -190,8 +190,9 @@ def test_statespace_arrays_and_structural_sizes(fmus):
         # a flat (row-major) A is the same parameter
         with FMUPropagator(fmus["ss3"], parameters={**params, "A": SS_A.ravel().tolist()}) as q:
             np.testing.assert_array_equal(q.step(x0, [0.2, -0.1], 0.2), p.step(x0, [0.2, -0.1], 0.2))
-    with FMUPropagator(fmus["ss3"]) as d:  # the structural start values: 2 states, 1 input
+    with FMUPlant(fmus["ss3"], outputs=["x", "time"], x0=[0.25, -0.5]) as d:  # the structural start values
         assert (d.n, d.m, d.state_names, d.input_names) == (2, 1, ["x[1]", "x[2]"], ["u[1]"])
+        assert d.read_outputs() == {"x[1]": 0.25, "x[2]": -0.5, "time": 0.0}
 
 
 def test_pythonfmu_states_named_setters_and_inputs_found(cart_fmu):

@@ -485,11 +485,11 @@ class FMUPropagator:
         return self._x_live.copy()
 
     def read_outputs(self) -> dict[str, float]:
-        """The current values of the ``outputs`` variables."""
+        """The current values of the ``outputs`` variables (an array's by element name: ``y[1]``, ...)."""
         self._ensure_open()
         if not self.output_names:
             return {}
-        return dict(zip(self.output_names, self._instance.read_outputs()))
+        return dict(zip(self._model.element_names(self._model.outputs), self._instance.read_outputs()))
 
     def get(self, names: Sequence[str]) -> np.ndarray:
         """Read any Real (FMI 2) or Float64 (FMI 3) variables by name (arrays flattened row-major, concatenated)."""
