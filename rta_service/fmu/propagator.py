@@ -5,7 +5,9 @@ the modes, engines and failures of the two classes it documents, which share the
 
 ``FMUPropagator`` wraps any FMI 2.0 or FMI 3.0 co-simulation FMU through
 fmpy, configured by variable NAMES: which variables are the state, which are
-the inputs, which parameters to set. It implements the
+the inputs, which parameters to set (state and inputs left out: what the
+FMU's ``ModelStructure`` lists, :mod:`.discovery`; FMI 3 arrays flattened
+row-major, :mod:`.layout`; ``doStep`` sizes checked, :mod:`.step_size`). It implements the
 :class:`rta_service.propagators.Propagator` protocol on numpy arrays, and the
 plant interface (``advance``, ``reset``, ``close``, context manager) for use
 as the truth model of a simulation. It composes the pieces of the package:
