@@ -507,3 +507,87 @@ def test_nothing_the_service_answered_is_missing_from_the_audit_log(logs, tmp_pa
     assert [r["record"] for r in records] == list(range(records[0]["record"], records[0]["record"] + len(records)))
     status, report = replay([str(f) for f in tmp_path.glob("audit.log*")])
     assert status == 0 and report["compared"] >= answered["decide"] and not report["differences"], report
+
+
+# ====================================================================== a replica stopped mid-stream
+REPLICA_LEASE_MS = 300
+
+
+def test_a_stopped_leader_mid_stream_the_standby_takes_the_stream_from_the_documented_fail_safe(logs):
+    """Two replicas behind a router, an agent streaming at 20 Hz; the leader is SIGSTOPped. The stream
+    goes quiet for no longer than the lease and the promotion (the client's own fail-safe covers it),
+    then the new leader's `safe` messages arrive with a higher term, each a decision or the documented
+    fail-safe of a leader that starts as after a reset (``no_state`` until every part is in), within
+    the bounds; and nothing more comes from the stopped one."""
+    rport = free_port()
+    procs = [Proc(["router", "--listen", ep(rport), "--lease-ms", str(REPLICA_LEASE_MS)], logs)]
+    stopped = None
+    try:
+        procs[0].wait_line("READY", READY_TIMEOUT)
+        replicas = [Proc(["serve", "--scenario", DEMO, "--filter-kind", "demo", "--no-warmup", "--service-name", "rep",
+                          "--lease-ms", str(REPLICA_LEASE_MS), "--deadline", "0.3", "--zenoh-mode", "client",
+                          "--connect", ep(rport)], logs) for _ in range(2)]
+        procs += replicas
+        for p in replicas:
+            p.wait_line("READY", READY_TIMEOUT)
+        with RTAClient(connect=[ep(rport)], service="rep", mode="client", timeout=DEADLINE) as c:
+            c.wait_ready(READY_TIMEOUT)
+            end = time.monotonic() + 15.0
+            while True:  # both replicas up, one leading
+                sts = {st["instance"]["pid"]: st for st in _statuses(c)}
+                roles = sorted(st["replica"]["role"] for st in sts.values())
+                if roles == ["leader", "standby"]:
+                    break
+                assert time.monotonic() < end, sts
+                time.sleep(0.05)
+            leader_pid = next(pid for pid, st in sts.items() if st["replica"]["role"] == "leader")
+            leader = next(p for p in replicas if p.p.pid == leader_pid)
+            safe = Collector()
+            c.subscribe_safe("agent1", safe)
+            c.status()
+            seq, t0 = [0], time.monotonic()
+
+            def desired_pump(stop):
+                while not stop.is_set():
+                    seq[0] += 1
+                    c.publish_desired("agent1", [0.1, 0.0], SC.dt, t=time.monotonic() - t0, seq=seq[0])
+                    stop.wait(0.05)
+
+            stop = threading.Event()
+            with StatePump(c, lambda: time.monotonic() - t0):
+                pump = threading.Thread(target=desired_pump, args=(stop,), daemon=True)
+                pump.start()
+                try:
+                    safe.wait_for(lambda r: r.status == "ok", 5.0)
+                    old_term = [r for _, r in safe.items if r.term is not None][-1].term
+                    os.kill(leader.p.pid, signal.SIGSTOP)
+                    stopped, t_stop = leader, time.monotonic()
+                    t_new = safe.wait_for(lambda r: r.term is not None and r.term > old_term, 10.0)
+                    safe.wait_for(lambda r: r.term is not None and r.term > old_term and r.status == "ok", 5.0)
+                finally:
+                    stop.set()
+                    pump.join(5)
+            with safe.cv:
+                items = list(safe.items)
+            before = [t for t, r in items if r.term == old_term and t < t_stop]
+            gap = t_new - max(before)
+            assert gap <= REPLICA_LEASE_MS / 1000 + 1.2 + MARGIN, gap  # the lease, the promotion, 2 loaded cores
+            assert not [r for t, r in items if r.term == old_term and t > t_stop + 0.2]  # nothing from the stopped one
+            new = [r for t, r in items if r.term is not None and r.term > old_term]
+            assert len({r.replica for r in new}) == 1 and new[0].replica != items[0][1].replica
+            first_ok = next(i for i, r in enumerate(new) if r.status == "ok")
+            assert all(r.fallback in (P.FALLBACK_NO_STATE, P.FALLBACK_STALE, P.FALLBACK_WATCHDOG)
+                       and r.status == P.STATUS_FAIL_SAFE for r in new[:first_ok]), [(r.status, r.fallback) for r in new]
+            assert all(_within_bounds(r.u) for r in new)
+    finally:
+        if stopped is not None:
+            os.kill(stopped.p.pid, signal.SIGCONT)
+        for p in reversed(procs):
+            p.stop()
+
+
+def _statuses(c) -> list[dict]:
+    try:
+        return c.status_all(timeout=0.5)
+    except (RTAUnavailable, RTATimeout):
+        return []
