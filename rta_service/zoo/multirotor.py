@@ -237,6 +237,21 @@ def sampling_margin(a_b: float, a_toward: float, dt: float) -> float:
 
 
 # -- constraints over the own-first state (own 6-vector first, the others cyclically after it) ----------------
+def own_row(h, alpha):
+    """The CBF row ``∇h·(f + g·a) + α(h) ≥ 0`` of an h of this vehicle's own block: ``f = [v, 0]``, ``g = [0; I]``.
+
+    The same row autodiff over the full state gives; given explicitly, the filter skips its relative-degree
+    probes (about a second of compiling per constraint and filter, twice with the soft fallback).
+    """
+    al = rta.constraints.as_alpha(alpha, "own_row")
+
+    def row(x, p):
+        val, grad = jax.value_and_grad(h)(x, p)
+        return grad[3:6], -(grad[:3] @ x[3:6] + al(val))
+
+    return row
+
+
 def half_space(name, normal, c, a_b, m, alpha, eps) -> rta.Constraint:
     o = jnp.asarray(normal)
 
@@ -246,7 +261,7 @@ def half_space(name, normal, c, a_b, m, alpha, eps) -> rta.Constraint:
     def h(x, p):  # still able to brake before it at a_b
         return braking(phi(x, p) - m, o @ x[3:6], a_b, eps)
 
-    return rta.Constraint(name, h, alpha=alpha, phi=phi)
+    return rta.Constraint(name, h, alpha=alpha, phi=phi, row=own_row(h, alpha))
 
 
 def keep_out(name, centre, radius, a_b, m, alpha, eps) -> rta.Constraint:
@@ -260,7 +275,7 @@ def keep_out(name, centre, radius, a_b, m, alpha, eps) -> rta.Constraint:
         rho = jnp.sqrt(r @ r + 1e-12)
         return braking(rho - radius - m, -(r @ x[3:5]) / rho, a_b, eps)
 
-    return rta.Constraint(name, h, alpha=alpha, phi=phi)
+    return rta.Constraint(name, h, alpha=alpha, phi=phi, row=own_row(h, alpha))
 
 
 def speed_limit(v_max, dt, a_max, alpha) -> rta.Constraint:
@@ -432,10 +447,10 @@ def make(**options) -> MultirotorScenario:
 
 def _check_start(constraints, params, x0) -> None:
     """Refuse an initial state outside the control-invariant set (h < 0) of any vehicle, naming both."""
+    values = jax.jit(lambda x, perm: jnp.stack([c.value(own_first(x, {"perm": perm}), None) for c in constraints]))
     for i, p in enumerate(params):
-        z = own_first(jnp.asarray(x0), {"perm": jnp.asarray(p["perm"])})
-        for c in constraints:
-            h = float(c.value(z, p))
+        hs = np.asarray(values(jnp.asarray(x0), jnp.asarray(p["perm"])))
+        for c, h in zip(constraints, hs):
             if not h >= 0:
                 raise ScenarioOptionError(f"multirotor: uav{i + 1} starts outside constraint {c.name} (h = {h:.3g}); "
                                           f"give an x0 inside every constraint with room to brake")
