@@ -346,3 +346,22 @@ def test_mavsdk_connects_arms_and_flies_offboard_velocity():
         sdk.destroy()
         link.stop()
     assert link.error is None
+
+
+def test_pure_position_acceleration_and_yaw_setpoints():
+    v = SimVehicle(VehicleConfig(start_airborne=True, start_position=(0.0, 0.0, -10.0)))
+    to = setpoint_from_local_ned(0b100111111000, FRAME_LOCAL_NED, [5.0, -3.0, -12.0], [0] * 3, [0] * 3,
+                                 math.pi / 2, 0, 0.0, v.state.pos)  # position and yaw
+    v.setpoint(to)
+    assert v.set_mode("OFFBOARD") == 0
+    for k in range(1500):
+        v.setpoint(to)
+        v.step(0.01)
+        assert abs(v.state.yaw_rate) <= 1.5 + 1e-12  # turns at the yaw-rate limit at most
+    np.testing.assert_allclose(v.state.pos, [5.0, -3.0, -12.0], atol=0.05)
+    assert v.state.yaw == pytest.approx(math.pi / 2, abs=1e-3)
+    acc = setpoint_from_local_ned(0b110000111111, FRAME_LOCAL_NED, [0] * 3, [0] * 3, [1.0, -0.5, 0.2], 0, 0,
+                                  v.state.yaw, v.state.pos)  # acceleration only
+    v.setpoint(acc)
+    v.step(0.01)
+    np.testing.assert_allclose(v.state.acc, [1.0, -0.5, 0.2], atol=1e-12)
