@@ -279,3 +279,16 @@ def test_a_decoder_failure_without_text_still_names_what_failed():
     """msgpack's nesting limit raises an exception with no text: the message was "payload is not valid msgpack: "."""
     code, message = _code_and_message(b"\x91" * 100_000, P.MSGPACK)
     assert code == P.E_DECODE and message.rstrip().endswith("StackError"), message
+
+
+# ====================================================================== documented, found undocumented by the campaign
+@pytest.mark.parametrize("enc", [P.JSON, P.MSGPACK])
+def test_unknown_fields_are_ignored_and_a_repeated_key_counts_last(enc):
+    msg = P.filter_request(4, 0.5, [0.0] * STATE_DIM, [0.1, 0.2], 0.05)
+    msg["client_note"] = {"any": ["thing", 1]}
+    assert P.decode_filter_request(P.dumps(msg, enc), enc, STATE_DIM, CONTROL_DIM).seq == 4
+    twice = b'{"v":2,"v":1}' if enc == P.JSON else b"\x82\xa1v\x02\xa1v\x01"
+    P.check_version(P.loads(twice, enc))  # version 1: the last "v"
+    with pytest.raises(P.ProtocolError) as ei:
+        P.check_version(P.loads(b'{"v":1,"v":2}' if enc == P.JSON else b"\x82\xa1v\x01\xa1v\x02", enc))
+    assert ei.value.code == P.E_VERSION
