@@ -365,3 +365,28 @@ def test_pure_position_acceleration_and_yaw_setpoints():
     v.setpoint(acc)
     v.step(0.01)
     np.testing.assert_allclose(v.state.acc, [1.0, -0.5, 0.2], atol=1e-12)
+
+
+def test_signed_link_drops_unsigned_commands(tmp_path):
+    key = bytes(range(32))
+    port = free_udp_port()
+    link = VehicleLink(SimVehicle(VehicleConfig(start_airborne=True, start_position=(0, 0, -10))),
+                       f"udpin:127.0.0.1:{port}", signing_key=key).start()
+    signed, unsigned = Gcs(port), None
+    try:
+        signed.conn.setup_signing(key, sign_outgoing=True)
+        signed.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        hb = signed.wait("HEARTBEAT", lambda m: m.get_srcSystem() == 1)
+        assert hb.get_msgbuf()[2] & 0x01  # the vehicle signs what it sends
+        assert signed.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+        unsigned = Gcs(port)
+        unsigned.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+        time.sleep(0.5)
+        with link.lock:
+            assert link.vehicle.state.armed and link.counters["rejected"] >= 2  # its heartbeat and command
+    finally:
+        signed.close()
+        if unsigned is not None:
+            unsigned.close()
+        link.stop()
+    assert link.error is None

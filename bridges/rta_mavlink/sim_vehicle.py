@@ -49,7 +49,8 @@ The MAVLink side (:mod:`rta_mavlink.vehicle_link`)::
 
     link = VehicleLink(SimVehicle(cfg), endpoint="udpout:127.0.0.1:14540",   # pymavlink: udpin:/udpout:/tcp:/tcpin:
                        system_id=1, component_id=1, log_path="path.csv",      # log_path None: no log
-                       telemetry_hz=50.0, physics_hz=100.0)
+                       telemetry_hz=50.0, physics_hz=100.0,
+                       signing_key=None, require_signing=True)   # 32-byte MAVLink 2 key: sign, drop unsigned
     with link:            # start(): a thread runs the loop in real time; stop() ends it and closes the log
         link.vehicle.state / link.fence_items() / link.counters   # read under link.lock
     read_log("path.csv") -> dict of numpy arrays, one per column below
@@ -66,7 +67,8 @@ mission type; a FENCE upload must hold only fence items (MAV_CMD_NAV_FENCE_*).
 The command line (:mod:`rta_mavlink.vehicle_cli`): ``rta-service sim-vehicle --endpoint URL
 [--system-id 1] [--flavour px4|ardupilot] [--log PATH.csv] [--duration S] [--offboard-timeout S]
 [--loss-action hold|land] [--start-airborne ALT_M] [--start-position N,E] [--home LAT,LON,ALT]
-[--accel-horizontal 5] [--accel-vertical 3] [--tilt-max 35] [--k-v 2] [--telemetry-hz 50]``; prints
+[--accel-horizontal 5] [--accel-vertical 3] [--tilt-max 35] [--k-v 2] [--telemetry-hz 50]
+[--key PATH [--allow-unsigned]]`` (the key file as the bridge reads it: 64 hex digits or 32 raw bytes); prints
 ``sim-vehicle ready endpoint=URL system_id=N`` once its endpoint is open, runs until SIGINT/SIGTERM or
 ``--duration``, then closes the log and prints ``sim-vehicle done``.
 

@@ -22,6 +22,8 @@ class SimVehicleOptions:
     duration: float | None = None
     telemetry_hz: float = 50.0
     vehicle: dict = field(default_factory=dict)  # VehicleConfig's fields
+    key_file: str | None = None  # MAVLink 2 signing key (64 hex digits or 32 raw bytes)
+    require_signing: bool = True  # with a key: unsigned incoming messages are dropped
 
 
 def _numbers(flag: str, text: str, count: int) -> tuple[float, ...]:
@@ -57,15 +59,28 @@ def options_from_args(args) -> SimVehicleOptions:
     from rta_mavlink.sim_vehicle import VehicleConfig
 
     VehicleConfig(**veh)  # a bad combination is a usage error here, not a crash in main
-    return SimVehicleOptions(args.endpoint, args.system_id, args.log, args.duration, args.telemetry_hz, veh)
+    if args.allow_unsigned and not args.key:
+        raise ValueError("--allow-unsigned needs --key")
+    if args.key:
+        from rta_mavlink.mavlink_io import read_key
+
+        read_key(args.key, "--key")  # an unreadable or malformed key file is a usage error (LinkError is a ValueError)
+    return SimVehicleOptions(args.endpoint, args.system_id, args.log, args.duration, args.telemetry_hz, veh,
+                             args.key, not args.allow_unsigned)
 
 
 def main(opts: SimVehicleOptions) -> int:
     from rta_mavlink.sim_vehicle import SimVehicle, VehicleConfig
     from rta_mavlink.vehicle_link import VehicleLink
 
+    key = None
+    if opts.key_file:
+        from rta_mavlink.mavlink_io import read_key
+
+        key = read_key(opts.key_file, "--key")
     link = VehicleLink(SimVehicle(VehicleConfig(**opts.vehicle)), opts.endpoint, system_id=opts.system_id,
-                       log_path=opts.log, telemetry_hz=opts.telemetry_hz, physics_hz=max(100.0, opts.telemetry_hz))
+                       log_path=opts.log, telemetry_hz=opts.telemetry_hz, physics_hz=max(100.0, opts.telemetry_hz),
+                       signing_key=key, require_signing=opts.require_signing)
 
     def on_signal(signum, frame):
         link._stop.set()
@@ -110,5 +125,10 @@ def add_commands(sub) -> None:
     p.add_argument("--k-v", dest="k_v", type=float, default=2.0, help="velocity tracking gain, 1/s (default 2)")
     p.add_argument("--telemetry-hz", dest="telemetry_hz", type=float, default=50.0,
                    help="LOCAL_POSITION_NED / ATTITUDE rate (default 50)")
+    p.add_argument("--key", default=None, metavar="PATH",
+                   help="MAVLink 2 signing key file (64 hex digits or 32 raw bytes): sign everything sent and drop "
+                        "unsigned or badly signed incoming messages")
+    p.add_argument("--allow-unsigned", dest="allow_unsigned", action="store_true",
+                   help="with --key: accept unsigned incoming messages too")
     p.set_defaults(func=flags.command(options_from_args, main))
 

@@ -58,7 +58,8 @@ class VehicleLink:
     """A :class:`SimVehicle` behind a pymavlink endpoint (``udpin:``/``udpout:``/``tcp:``/``tcpin:``)."""
 
     def __init__(self, vehicle: SimVehicle, endpoint: str, system_id: int = 1, component_id: int = 1,
-                 log_path=None, telemetry_hz: float = 50.0, physics_hz: float = 100.0):
+                 log_path=None, telemetry_hz: float = 50.0, physics_hz: float = 100.0,
+                 signing_key: bytes | None = None, require_signing: bool = True, signing_link_id: int = 0):
         if not 1 <= int(system_id) <= 255 or not 1 <= int(component_id) <= 255:
             raise ValueError(f"system_id and component_id must be in 1..255, got {system_id}, {component_id}")
         if not (0 < telemetry_hz <= physics_hz <= 1000):
@@ -68,11 +69,15 @@ class VehicleLink:
         self.system_id, self.component_id = int(system_id), int(component_id)
         self.log_path = None if log_path is None else str(log_path)
         self.telemetry_hz, self.physics_hz = float(telemetry_hz), float(physics_hz)
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError(f"a MAVLink signing key is 32 bytes, got {len(signing_key)}")
+        self.signing_key, self.require_signing, self.signing_link_id = signing_key, bool(require_signing), int(signing_link_id)
         self.home = fence.Home(*vehicle.cfg.home)
         self.params = _param_table(vehicle)
         self.missions: dict[int, list] = {fence.MISSION_TYPE_MISSION: [], fence.MISSION_TYPE_FENCE: [],
                                           fence.MISSION_TYPE_RALLY: []}
-        self.counters = {"setpoints": 0, "setpoints_refused": 0, "commands": 0, "uploads": 0, "uploads_refused": 0}
+        self.counters = {"setpoints": 0, "setpoints_refused": 0, "commands": 0, "uploads": 0, "uploads_refused": 0,
+                         "rejected": 0}
         self.last_refusal = ""
         self.lock = threading.Lock()
         self._upload: _Upload | None = None
@@ -89,6 +94,11 @@ class VehicleLink:
         self._conn = mavutil.mavlink_connection(self.endpoint, source_system=self.system_id,
                                                 source_component=self.component_id, dialect="common",
                                                 autoreconnect=True)
+        if self.signing_key is not None:
+            # signs what it sends; pymavlink turns an unsigned or badly signed incoming message into BAD_DATA
+            # (dropped, counted) unless unsigned ones are allowed
+            self._conn.setup_signing(self.signing_key, sign_outgoing=True, link_id=self.signing_link_id,
+                                     allow_unsigned_callback=None if self.require_signing else (lambda mav, msg_id: True))
         if self.log_path:
             self._log_file = open(self.log_path, "w", newline="")
             self._log = csv.writer(self._log_file)
@@ -226,7 +236,10 @@ class VehicleLink:
 
     def _handle(self, msg) -> None:
         kind = msg.get_type()
-        if kind == "BAD_DATA" or msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == self.component_id:
+        if kind == "BAD_DATA":
+            self.counters["rejected"] += 1  # garbage, or unsigned / badly signed where signing is required
+            return
+        if msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == self.component_id:
             return
         handler = getattr(self, "_on_" + kind.lower(), None)
         if handler is not None and (kind in ("TIMESYNC",) or self._for_us(msg)):
