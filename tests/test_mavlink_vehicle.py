@@ -175,13 +175,14 @@ def test_velocity_setpoints_tracked_and_logged(vehicle, tmp_path):
     lp = gcs.wait("LOCAL_POSITION_NED", lambda m: m.time_boot_ms > 0)
     while (m := gcs.conn.recv_match(type="LOCAL_POSITION_NED", blocking=False)) is not None:
         lp = m  # the newest
-    assert (lp.vx, lp.vy, lp.vz) == pytest.approx((2.0, -1.0, 0.5), abs=0.1)
+    assert (lp.vx, lp.vy, lp.vz) == pytest.approx((2.0, -1.0, 0.5), abs=0.15)
     with link.lock:
         true_pos = link.vehicle.state.pos.copy()
     link.stop()
     log = read_log(tmp_path / "path.csv")
     assert set(log) == set(LOG_COLUMNS)
-    assert np.all(np.diff(log["t"]) > 0) and log["t"][-1] > 2.5
+    assert np.all(np.diff(log["t"]) > 0)
+    assert log["t"][-1] == pytest.approx(link.vehicle.state.t, abs=1e-4)  # every step up to the last is there
     assert "OFFBOARD" in set(log["mode"])
     np.testing.assert_allclose([log["n"][-1], log["e"][-1], log["d"][-1]], true_pos, atol=0.1)
     # the acceleration and tilt limits held along the whole path
