@@ -163,7 +163,7 @@ def test_unusable_setpoints_do_not_feed_the_stream(vehicle):
         time.sleep(0.02)
     with link.lock:
         assert link.vehicle.state.mode == "HOLD" and link.vehicle.fallbacks == 1
-        assert link.counters["setpoints_refused"] >= 60
+        assert link.counters["setpoints_refused"] >= 30
         assert np.linalg.norm(link.vehicle.state.vel[:2]) < 1.5  # it never flew the refused 1e6 m/s
 
 

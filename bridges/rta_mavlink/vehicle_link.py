@@ -152,7 +152,12 @@ class VehicleLink:
         next_t, tick, last_flush = time.monotonic(), 0, time.monotonic()
         while not self._stop.is_set() and (until is None or time.monotonic() < until):
             next_t += dt
-            while True:  # handle messages as they come until the next physics tick
+            # what has arrived is handled before the step even when the loop runs late (catching up must not
+            # age the setpoint stream), then messages as they come until the next physics tick
+            while (msg := self._conn.recv_match(blocking=False)) is not None:
+                with self.lock:
+                    self._handle(msg)
+            while True:
                 left = next_t - time.monotonic()
                 if left <= 0:
                     break
