@@ -247,3 +247,21 @@ def test_fence_items_become_scenario_options():
     sc = get_scenario("multirotor", **opts, alt_min=2.0, x0=[0, 0, -10, 0, 0, 0])
     names = sc.make_filter("uav1").constraint_names
     assert names == ("fence_edge_0", "fence_edge_1", "fence_edge_2", "fence_edge_3", "alt_floor", "keep_out_0")
+
+
+def test_options_from_a_toml_service_config(tmp_path):
+    """Plain data all the way: a service config's [scenario] options table builds the scenario."""
+    from rta_service.service import config
+    from rta_service.service.scenario import load_scenario
+
+    path = tmp_path / "svc.toml"
+    path.write_text('[scenario]\nname = "multirotor"\n'
+                    'options = { n_vehicles = 2, fence_polygon = [[-30, -30], [30, -20], [35, 25], [-25, 30]], '
+                    'alt_min = 2, alt_max = 30, keep_outs = [[5.0, 12.0, 3]], separation = 4, margin = 0.5, k_v = 2.5 }\n')
+    cfg = config.load(str(path))
+    sc = load_scenario(cfg.scenario, cfg.scenario_options)
+    assert sc.agents == ["uav1", "uav2"] and sc.options["k_v"] == 2.5 and sc.options["margin"] == 0.5
+    assert config.check_against_scenario(cfg, sc) == ["uav1", "uav2"]
+    assert sc.make_filter("uav2").constraint_names == (
+        "fence_edge_0", "fence_edge_1", "fence_edge_2", "fence_edge_3", "alt_floor", "alt_ceiling", "keep_out_0",
+        "separation_1")
