@@ -25,7 +25,7 @@ import time
 from rta_mavlink.mavlink_io import Link, mavlink
 
 FENCE = mavlink.MAV_MISSION_TYPE_FENCE
-FENCE_KEYS = ("fence_box", "fence_polygon", "alt_min", "alt_max", "keep_outs")
+FENCE_KEYS = ("fence_box", "fence_polygon", "keep_outs")  # what a MAVLink fence gives (no altitudes)
 RETRY_S = 0.5
 RETRIES = 5
 

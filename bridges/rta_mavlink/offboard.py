@@ -27,7 +27,7 @@ from rta_mavlink.mavlink_io import mavlink, mavutil
 from rta_mavlink.setpoints import ACC_BITS, POS_BITS, YAW_IGNORE, YAW_RATE_IGNORE
 
 VELOCITY_MASK = POS_BITS | ACC_BITS | YAW_IGNORE | YAW_RATE_IGNORE  # MAVSDK's set_velocity_ned without yaw
-PX4_OFFBOARD = 6 << 16  # PX4 custom_mode: main mode OFFBOARD in bits 16..23
+PX4_OFFBOARD = 6  # PX4 main mode OFFBOARD (MAV_CMD_DO_SET_MODE param2; HEARTBEAT carries it as 6 << 16)
 BASE_CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
 
@@ -133,7 +133,7 @@ class OffboardScript:
         while time.monotonic() < end:
             self.send_velocity(np.zeros(3))
             time.sleep(1.0 / rate)
-        return self.command(mavlink.MAV_CMD_DO_SET_MODE, BASE_CUSTOM, PX4_OFFBOARD)
+        return self.command(mavlink.MAV_CMD_DO_SET_MODE, BASE_CUSTOM, PX4_OFFBOARD, 0)
 
     def fly(self, plan: Callable[[float, np.ndarray], np.ndarray], duration: float, rate: float = 50.0) -> None:
         """Send ``plan(t, x)`` (NED velocity) at ``rate`` Hz for ``duration`` s."""
@@ -149,9 +149,10 @@ class OffboardScript:
             k += 1
             time.sleep(max(0.0, t0 + k / rate - time.monotonic()))
 
-    def states_since(self, t: float) -> np.ndarray:
+    def track(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(times, states)``: every LOCAL_POSITION_NED heard, on this process's monotonic clock."""
         with self._lock:
-            return np.array([x for (tt, x) in self.path if tt >= t])
+            return np.array([t for t, _ in self.path]), np.array([x for _, x in self.path])
 
     def close(self) -> None:
         self._stop.set()
