@@ -28,7 +28,11 @@ class RunOptions:
     seed: int = 0
     mode: str = "scan"  # simulate: scan, loop or loop-team
     samples: int = 1000  # verify
-    batch: int = 100  # verify
+    batch: int = 100  # verify: episodes per device per program call
+    devices: int | None = None  # verify: JAX devices to shard the episodes over (None: all)
+    coordinator: str | None = None  # verify over several hosts: jax.distributed's coordinator address
+    num_processes: int | None = None
+    process_id: int | None = None
 
 
 def scenario_options(name: str, given: dict) -> dict:
@@ -43,9 +47,15 @@ def options_from_args(args) -> RunOptions:
     opts = RunOptions(scenario=args.scenario, out=Path(args.out), filter_kind=args.filter_kind, steps=args.steps,
                       seed=args.seed,
                       scenario_options=scenario_options(args.scenario, {k: getattr(args, k) for k in SCENARIO_FLAGS}))
-    for k in ("mode", "samples", "batch"):
+    for k in ("mode", "samples", "batch", "devices", "coordinator", "num_processes", "process_id"):
         if hasattr(args, k):
             setattr(opts, k, getattr(args, k))
+    if opts.devices is not None and opts.coordinator is None and opts.num_processes is None:
+        import jax  # (with jax.distributed, the devices are known only after it starts)
+
+        if not 1 <= opts.devices <= jax.device_count():
+            raise ValueError(f"--devices {opts.devices}: there are {jax.device_count()} JAX devices; give 1 to "
+                             f"{jax.device_count()} (more CPU devices: XLA_FLAGS=--xla_force_host_platform_device_count=N)")
     return opts
 
 
@@ -88,7 +98,14 @@ def add_commands(sub) -> None:
     p = sub.add_parser("verify", help="random safe initial conditions, all episodes vmapped: violations and margins")
     _common(p)
     p.add_argument("--samples", type=int, default=1000)
-    p.add_argument("--batch", type=int, default=100, help="episodes per vmapped batch")
+    p.add_argument("--batch", type=int, default=100, help="episodes per vmapped batch (per device)")
+    p.add_argument("--devices", type=int, default=None,
+                   help="shard the episodes over the first N JAX devices (default: all; the results do not depend on it)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="several hosts: jax.distributed's coordinator address (with --num-processes, --process-id; "
+                        "the same command on every host, see docs/verify_devices.md)")
+    p.add_argument("--num-processes", dest="num_processes", type=int, default=None)
+    p.add_argument("--process-id", dest="process_id", type=int, default=None)
     p.set_defaults(func=flags.command(options_from_args, main_verify))
 
 
@@ -152,13 +169,19 @@ def main_verify(args: RunOptions) -> int:
     from rta_service.sim import simulate_batch
     from rta_service.sim.figures import histogram_figure
 
+    import jax
+
+    if args.coordinator is not None or args.num_processes is not None:
+        from rta_service.sim.devices import initialize_distributed
+
+        initialize_distributed(args.coordinator, args.num_processes, args.process_id)  # before any computation
     sc = _scenario(args)
     steps = args.steps if args.steps is not None else sc.steps
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
     x0s, tried = sample_safe(sc, args.filter_kind, args.samples, args.seed)
     with tqdm(total=args.samples, desc=f"verify {sc.name}", unit="episode") as bar:
-        st = simulate_batch(sc, x0s, kind=args.filter_kind, steps=steps, batch=args.batch, progress=bar.update)
+        st = simulate_batch(sc, x0s, kind=args.filter_kind, steps=steps, batch=args.batch, progress=bar.update,
+                            devices=args.devices)
     names = st["names"]
     worst = st["min_phi"].min(axis=1)
     e = int(np.argmin(worst))
@@ -177,11 +200,17 @@ def main_verify(args: RunOptions) -> int:
         "min_phi": {n: float(st["min_phi"][:, j].min()) for j, n in enumerate(names)},
         "min_h": {n: float(st["min_h"][:, j].min()) for j, n in enumerate(names)},
         "compile_s": st["compile_s"], "run_s": st["run_s"],
+        "devices": st["devices"], "processes": jax.process_count(),
     }
+    code = 0 if report["violations"] == 0 else 1
+    if jax.process_index() != 0:  # every process has the whole result; one writes it
+        return code
+    out.mkdir(parents=True, exist_ok=True)
     (out / "figures").mkdir(exist_ok=True)
     histogram_figure(st, out / "figures" / "min_phi_histogram.png",
                      f"verify {sc.name}: min φ per episode ({args.samples} episodes × {steps} steps)")
     np.savez_compressed(out / "episodes.npz", x0=x0s, **{k: v for k, v in st.items() if isinstance(v, np.ndarray)})
     (out / "verify.json").write_text(json.dumps(report, indent=2))
-    print(json.dumps({k: report[k] for k in ("scenario", "samples", "steps", "violations", "worst_margin", "run_s")}))
-    return 0 if report["violations"] == 0 else 1
+    print(json.dumps({k: report[k] for k in ("scenario", "samples", "steps", "violations", "worst_margin", "run_s",
+                                             "devices")}))
+    return code

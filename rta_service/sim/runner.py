@@ -285,13 +285,20 @@ def simulate(scenario, mode: str = "scan", **kw) -> SimResult:
 
 
 def simulate_batch(scenario, x0s, kind: str = "explicit_asif", steps: int | None = None, batch: int = 100,
-                   progress: Callable[[int], None] | None = None, **filter_opts) -> dict:
+                   progress: Callable[[int], None] | None = None, devices=None, **filter_opts) -> dict:
     """Many episodes from the initial states ``x0s`` (E, n), vmapped; per-episode statistics only.
+
+    ``devices`` (default: every JAX device, of every process): with more than one, each program call runs
+    ``batch`` episodes on every device (:mod:`rta_service.sim.devices`), the same per-device program as a
+    single device's, so the statistics are identical to a one-device run's; an int takes the first ones.
 
     Returns numpy arrays: ``min_phi``/``min_h`` (E, nc) over time and agents,
     ``argmin_step`` (E, nc), ``interventions`` (E,), ``violations`` (E,)
-    (steps with any φ < 0), ``fallbacks`` (E,); plus ``names``, ``compile_s``, ``run_s``.
+    (steps with any φ < 0), ``fallbacks`` (E,); plus ``names``, ``compile_s``, ``run_s``, ``devices``.
     """
+    from rta_service.sim import devices as dev
+
+    devs = dev.select_devices(devices)
     steps, dt, N, filt, step, P, values = _vmapped_setup(scenario, kind, steps, filter_opts)
     nc = len(filt.constraint_names)
 
@@ -319,22 +326,31 @@ def simulate_batch(scenario, x0s, kind: str = "explicit_asif", steps: int | None
     x0s = np.asarray(x0s, np.float64)
     E = x0s.shape[0]
     batch = max(1, min(batch, E))
-    pad = (-E) % batch
+    D = len(devs)
+    chunk = batch * D  # every device runs `batch` episodes per call: the single-device program's width
+    pad = (-E) % chunk
     xpad = np.concatenate([x0s, np.repeat(x0s[-1:], pad, axis=0)]) if pad else x0s
     t0 = time.perf_counter()
-    fn = jax.jit(jax.vmap(episode)).lower(jnp.asarray(xpad[:batch])).compile()
+    if D == 1:
+        fn = jax.jit(jax.vmap(episode)).lower(jnp.asarray(xpad[:batch])).compile()
+        place, fetch = jnp.asarray, np.asarray
+    else:
+        sharding = dev.episode_sharding(devs)
+        spec = jax.ShapeDtypeStruct((chunk, xpad.shape[1]), jnp.float64, sharding=sharding)
+        fn = jax.jit(jax.vmap(episode), in_shardings=sharding, out_shardings=sharding).lower(spec).compile()
+        place, fetch = (lambda x: dev.put(x, sharding)), dev.fetch
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     parts = []
-    for b in range(0, xpad.shape[0], batch):
-        out = fn(jnp.asarray(xpad[b : b + batch]))
-        parts.append([np.asarray(o) for o in out])
+    for b in range(0, xpad.shape[0], chunk):
+        out = fn(place(xpad[b : b + chunk]))
+        parts.append([fetch(o) for o in out])
         if progress:
-            progress(min(batch, E - b))
+            progress(min(chunk, E - b))
     run_s = time.perf_counter() - t0
     cols = [np.concatenate([p[j] for p in parts])[:E] for j in range(6)]
     return {
         "names": tuple(filt.constraint_names), "min_phi": cols[0], "argmin_step": cols[1], "min_h": cols[2],
         "interventions": cols[3], "violations": cols[4], "fallbacks": cols[5], "compile_s": compile_s,
-        "run_s": run_s, "steps": steps, "agents": N,
+        "run_s": run_s, "steps": steps, "agents": N, "devices": D,
     }
