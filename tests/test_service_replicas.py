@@ -292,6 +292,10 @@ def _loop(c, seconds: float, at: float | None = None, action=None, timeout: floa
     return out
 
 
+def _kill(pid: int) -> None:
+    os.kill(pid, signal.SIGKILL)
+
+
 def _longest_gap(recs: list[dict]) -> float:
     done = [r["done"] for r in recs if r.get("ok")]
     return max(b - a for a, b in zip(done, done[1:]))
@@ -319,8 +323,8 @@ def test_stopped_standby_does_not_slow_the_leader_and_returns_as_standby(routed)
 
 
 # ====================================================================== 4./5. failover
-def _failover(fleet, c, sig, bound_s: float):
-    """Latch the leader's agent1 filter, run the 100 Hz loop, send ``sig`` to the leader: the standby must
+def _failover(fleet, c, hit, bound_s: float):
+    """Latch the leader's agent1 filter, run the 100 Hz loop, ``hit(pid)`` the leader: the standby must
     answer within ``bound_s`` with a new term and the filter state of a reset."""
     leader, standby, sts = fleet.pair(c)
     old, new = sts[leader.p.pid]["replica"], sts[standby.p.pid]["replica"]
@@ -329,7 +333,7 @@ def _failover(fleet, c, sig, bound_s: float):
     assert pushed.intervening and pushed.replica == old["zid"] and pushed.term == old["term"]
     assert "latched" in _loop(c, 0.05)[0]["reply"].active  # the leader's filter state: latched
     decided_before = _counters(fleet.statuses(c)[standby.p.pid])["requests"]
-    recs = _loop(c, 0.5 + bound_s + 1.0, at=0.5, action=lambda: os.kill(leader.p.pid, sig))
+    recs = _loop(c, 0.5 + bound_s + 1.0, at=0.5, action=lambda: hit(leader.p.pid))
     i = next(i for i, r in enumerate(recs) if r.get("signal"))
     t_sig = recs[i]["done"]
     new_oks = [r for r in recs[i + 1:] if r.get("ok") and r["reply"].replica == new["zid"]]
@@ -345,15 +349,27 @@ def _failover(fleet, c, sig, bound_s: float):
     assert all(r["reply"].replica == new["zid"] for r in recs[j:] if r.get("ok"))
     st = fleet.statuses(c)[standby.p.pid]
     assert st["replica"]["role"] == "leader" and st["replica"]["term"] == old["term"] + 1
-    # its counters count what it decided: the answers it gave (each request once)
-    assert _counters(st)["requests"] - decided_before == len(new_oks)
+    # its counters count what it decided: nothing while it stood by, then each request it answered, and
+    # no more than were sent after the signal (a reply may come after the client's timeout)
+    sent_after = sum(1 for r in recs[i + 1:] if "reply" in r or "error" in r)
+    decided = _counters(st)["requests"] - decided_before
+    assert len(new_oks) <= decided <= sent_after, (len(new_oks), decided, sent_after)
     return leader, standby
 
 
 def test_sigstopped_leader_the_standby_takes_over_and_the_resumed_one_stands_by(routed):
     c = routed.client
-    leader, standby = _failover(routed, c, signal.SIGSTOP, STOP_GAP_S)
-    os.kill(leader.p.pid, signal.SIGCONT)
+    stopped = []
+
+    def stop(pid):
+        stopped.append(pid)
+        os.kill(pid, signal.SIGSTOP)
+
+    try:
+        leader, standby = _failover(routed, c, stop, STOP_GAP_S)
+    finally:
+        for pid in stopped:
+            os.kill(pid, signal.SIGCONT)
     # the resumed old leader sees the newer term and steps down (reset): it never preempts
     lead2, stand2, sts = routed.pair(c)
     assert (lead2, stand2) == (standby, leader), routed.logs_tail()
@@ -363,7 +379,7 @@ def test_sigstopped_leader_the_standby_takes_over_and_the_resumed_one_stands_by(
 
 def test_killed_leader_the_standby_takes_over_and_a_restarted_replica_stands_by(routed):
     c = routed.client
-    leader, standby = _failover(routed, c, signal.SIGKILL, KILL_GAP_S)
+    leader, standby = _failover(routed, c, _kill, KILL_GAP_S)
     leader.p.wait(10)
     routed.replicas.remove(leader)
     fresh = routed.add()
@@ -387,6 +403,6 @@ def test_peers_exactly_one_decides_and_a_killed_leader_fails_over(tmp_path):
             c.wait_ready(READY_TIMEOUT)
             leader, _, _ = _assert_exactly_one_decides(fleet, c, n=10)
             assert leader is first  # the older replica leads: the newer one joined as a standby
-            _failover(fleet, c, signal.SIGKILL, KILL_GAP_S)
+            _failover(fleet, c, _kill, KILL_GAP_S)
     finally:
         fleet.stop_all()
