@@ -4,6 +4,7 @@ mode machine and setpoint decoding where real time would only slow the test down
 
 import math
 import os
+from dataclasses import replace as dataclass_replace
 import socket
 import subprocess
 import sys
@@ -391,3 +392,37 @@ def test_signed_link_drops_unsigned_commands(tmp_path):
             unsigned.close()
         link.stop()
     assert link.error is None
+
+
+def test_fence_conversions_and_refusals():
+    home = fence.Home(*HOME)
+    ned = np.array([123.4, -567.8, -20.0])
+    np.testing.assert_allclose(fence.ned_from_global(*fence.global_from_ned(ned, home), home), ned, atol=1e-6)
+    assert fence.ned_from_global(HOME[0] + 1e-5, HOME[1], HOME[2], home)[0] == pytest.approx(1.1132, abs=1e-4)
+    # inclusion circle → inscribed polygon (inside the circle); exclusion polygon → circumscribing keep-out
+    circle = [fence.MissionItem(0, fence.FRAME_GLOBAL_INT, fence.CIRCLE_INCLUSION, 50.0, x=int(HOME[0] * 1e7),
+                                y=int(HOME[1] * 1e7))]
+    poly = np.array(fence.fence_options(circle, home)["fence_polygon"])
+    assert len(poly) == 16 and np.max(np.linalg.norm(poly, axis=1)) <= 50.0 + 0.02
+    square = [[10.0, 10.0], [10.0, 14.0], [14.0, 14.0], [14.0, 10.0]]
+    excl = [dataclass_replace(it, command=fence.POLYGON_EXCLUSION) for it in fence.fence_items(home, polygon=square)]
+    (n, e, r), = fence.fence_options(excl, home)["keep_outs"]
+    assert math.hypot(n - 12.0, e - 12.0) < 0.02 and r == pytest.approx(math.sqrt(8.0), abs=0.02)
+    # refused, naming the item
+    dart = fence.fence_items(home, polygon=[[0, 0], [20, 10], [0, 3], [-20, 10]])
+    with pytest.raises(fence.FenceError, match="not convex"):
+        fence.fence_options(dart, home)
+    two = fence.fence_items(home, polygon=square) + circle_seq(circle, 4)
+    with pytest.raises(fence.FenceError, match="a second inclusion zone"):
+        fence.fence_options(two, home)
+    with pytest.raises(fence.FenceError, match="needs 4 consecutive items"):
+        fence.fence_options(fence.fence_items(home, polygon=square)[:3], home)
+    waypoint = [fence.MissionItem(0, fence.FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT)]
+    with pytest.raises(fence.FenceError, match="fence item 0 .*not a fence command"):
+        fence.fence_options(waypoint, home)
+    with pytest.raises(fence.FenceError, match="radius"):
+        fence.fence_options([dataclass_replace(circle[0], param1=0.0)], home)
+
+
+def circle_seq(items, start):
+    return [dataclass_replace(it, seq=start + k) for k, it in enumerate(items)]
