@@ -136,7 +136,7 @@ def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: st
             t1 = time.perf_counter()
             if mode == "on":  # the round's records written before the round ends: their CPU is this round's
                 end = time.monotonic() + 10
-                while h.status()["audit"]["records_written"] < seq["on"] and time.monotonic() < end:
+                while h.audit.written < seq["on"] and time.monotonic() < end:  # (not status(): it costs CPU itself)
                     time.sleep(0.002)
             cpu[mode].append((time.process_time() - c0) / n * 1e6)
             wall[mode].append((t1 - t0) / n * 1e6)

@@ -43,6 +43,7 @@ log = logging.getLogger("rta_service.service")
 
 MAX_PENDING = 16384  # records queued for the writer at most; beyond, a record is dropped (and counted)
 WARN_EVERY_S = 1.0  # a dropped record is logged at most this often
+CLOSE_TIMEOUT_S = 10.0  # close() waits this long for the writer's last drain (a hung disk must not hang shutdown)
 
 # A queued record: (kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at). Built by the host.
 Record = tuple
@@ -154,8 +155,12 @@ class AuditLog:
         self._stop.set()
         self._wake.set()
         if self._thread.is_alive():
-            self._thread.join(timeout=30.0)
+            self._thread.join(timeout=CLOSE_TIMEOUT_S)
         self._closed = True
+        if self._thread.is_alive():  # stuck in a write (a hung disk): shut down anyway, the rest counted as lost
+            left = collections.Counter(r[2] for r in [self._q.popleft() for _ in range(len(self._q))])
+            self._drop(dict(left), f"the writer did not finish within {CLOSE_TIMEOUT_S:g} s", count=sum(left.values()))
+            return
         self._write_pending()  # never started, or a record that came in after the writer's last drain
         self._close_file()
 
