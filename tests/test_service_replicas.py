@@ -11,7 +11,7 @@ and filter, ``--lease-ms 300``), behind an ``rta-service router`` and among peer
 3. a SIGSTOPped leader: the standby answers within a gap bounded by the lease, with a new term and
    the filter state of a reset (the demo filter's latch is gone); the resumed old leader stands by;
 4. a killed (-9) leader: the same, faster; a restarted replica joins as a standby;
-5. the same exactly-once and kill failover among two peers.
+5. the same exactly-once and kill failover among two peers (a lone peer leads for a client-mode session).
 """
 
 from __future__ import annotations
@@ -397,6 +397,10 @@ def test_peers_exactly_one_decides_and_a_killed_leader_fails_over(tmp_path):
         fleet.where = ["--listen", ep(p1)]
         first = fleet.add()
         first.wait_line("READY", READY_TIMEOUT)
+        # alone, it leads once something connects: here a client-mode session (no peer, no router)
+        with RTAClient(connect=[ep(p1)], mode="client", timeout=0.5) as lone:
+            lone.wait_ready(10.0)
+            assert lone.status()["replica"]["role"] == "leader"
         fleet.where = ["--listen", ep(p2), "--connect", ep(p1)]
         fleet.add().wait_line("READY", READY_TIMEOUT)
         with RTAClient(connect=[ep(p1), ep(p2)], timeout=0.5) as c:

@@ -12,7 +12,7 @@ The rule (docs/operations.md, "Replicas"):
   clocks say, and so never preempts a running leader.
 * The leading replica also declares a **claim** ``rta/<svc>/leader/<term>/<rank>/<zid>``.
   ``term`` counts the elections: one more than the highest term this replica ever saw.
-* A standby **promotes** when it is connected (an open Zenoh transport to a router or a peer)
+* A standby **promotes** when it is connected (an open Zenoh transport: a router, peer or client)
   and has settled (:data:`SETTLE_S` since it joined, since its last new transport, and since
   its own process last ran late by :data:`FROZEN_S`, for the others' tokens to reach it), it sees
   no other replica's claim, and it is the lowest-rank member it sees. A killed leader's tokens vanish at once (its sockets close); a stopped, hung or
@@ -286,10 +286,10 @@ class ReplicaElection:
             return None
 
     def _connected_now(self) -> bool:
-        """Whether the session has a router or peer right now (asked of Zenoh, not taken from the
-        transport events, which may come after the token withdrawals of the same lost link)."""
-        info = self.session.info
-        return bool(list(info.routers_zid()) or list(info.peers_zid()))
+        """Whether the session has an open transport (a router, peer or client) right now: asked of
+        Zenoh, not taken from the transport events, which may come after the token withdrawals of the
+        same lost link. (``peers_zid`` would miss a client-mode session connected to this peer.)"""
+        return bool(list(self.session.info.transports()))
 
     def _run(self) -> None:
         while (d := self._next_decision()) is not None:
