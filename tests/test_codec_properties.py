@@ -292,3 +292,32 @@ def test_unknown_fields_are_ignored_and_a_repeated_key_counts_last(enc):
     with pytest.raises(P.ProtocolError) as ei:
         P.check_version(P.loads(b'{"v":1,"v":2}' if enc == P.JSON else b"\x82\xa1v\x01\xa1v\x02", enc))
     assert ei.value.code == P.E_VERSION
+
+
+# ====================================================================== the client side: a reply is checked before it is used
+@SETTINGS
+@given(u=st.lists(finite, min_size=1, max_size=4), values=st.lists(any_float, max_size=4),
+       codec=st.sampled_from(["json", "strict", "msgpack"]), fail_safe=st.booleans())
+def test_every_reply_the_service_builds_passes_the_client_check(u, values, codec, fail_safe):
+    reply = P.fail_safe_reply(-1, u, P.FALLBACK_WATCHDOG, stale=["agent1"]) if fail_safe else _reply(u, values)
+    enc = P.MSGPACK if codec == "msgpack" else P.JSON
+    back = P.parse_reply(P.loads(P.encode_reply(reply, enc, strict_json=codec == "strict"), enc))
+    assert bits(back["u"]) == bits(u)
+
+
+@pytest.mark.parametrize("field,value,code", [
+    ("u", [math.nan, 0.0], P.E_NONFINITE), ("u", [math.inf], P.E_NONFINITE), ("u", [None, 0.0], P.E_TYPE),
+    ("u", ["0.1"], P.E_TYPE), ("u", [True], P.E_TYPE), ("u", [], P.E_TYPE), ("u", 0.5, P.E_TYPE), ("u", None, P.E_TYPE),
+    ("intervening", "false", P.E_TYPE), ("intervening", 0, P.E_TYPE), ("active", "wall", P.E_TYPE),
+    ("active", [1], P.E_TYPE), ("values", {"wall": "1"}, P.E_TYPE), ("values", [1.0], P.E_TYPE),
+    ("status", None, P.E_TYPE), ("fallback", 1, P.E_TYPE), ("seq", "3", P.E_TYPE), ("latency_us", "1", P.E_TYPE),
+    ("v", 2, P.E_VERSION),
+])
+def test_a_malformed_reply_is_refused_before_its_command_is_used(field, value, code):
+    """Was: any object with the nine fields passed, so a reply with u = [NaN, 0] (or strings, or a strict-JSON
+    null) reached the caller as its command (``FilterReply.u``)."""
+    reply = _reply([0.1, 0.0], [1.0])
+    reply[field] = value
+    with pytest.raises(P.ProtocolError) as ei:
+        P.parse_reply(json.loads(json.dumps(reply, allow_nan=True)))
+    assert ei.value.code == code, ei.value

@@ -531,10 +531,27 @@ def fail_safe_reply(seq: int, u, reason: str, latency_us: float = 0.0, stale: li
 
 
 def parse_reply(obj: Any) -> dict:
-    """Light validation of a reply (client side); raises ProtocolError."""
-    if not isinstance(obj, dict):
-        raise ProtocolError(E_NOT_OBJECT, "reply is not an object")
+    """Validate a reply or ``safe`` message (client side) before anything of it is used; raises
+    ProtocolError. Fail closed: a command ``u`` that is not a list of finite numbers (a non-finite
+    entry, a strict-JSON ``null``, a string) is refused, never handed on to be applied."""
+    check_version(obj)
     for f in REPLY_FIELDS:
         if f not in obj:
             raise ProtocolError(E_MISSING, f"reply lacks field {f!r}")
+    get_int(obj, "seq")
+    u = obj["u"]
+    if not isinstance(u, list) or not u:
+        raise ProtocolError(E_TYPE, f"reply field 'u' must be a non-empty array of numbers, got {show(u)}")
+    get_vector(obj, "u", len(u))  # every entry a finite number
+    if type(obj["intervening"]) is not bool:
+        raise ProtocolError(E_TYPE, f"reply field 'intervening' must be true or false, got {show(obj['intervening'])}")
+    if not isinstance(obj["active"], list) or not all(isinstance(a, str) for a in obj["active"]):
+        raise ProtocolError(E_TYPE, f"reply field 'active' must be an array of names, got {show(obj['active'])}")
+    values = obj["values"]  # constraint values may be non-finite (or null, in strict JSON)
+    if not isinstance(values, dict) or not all(v is None or _is_number(v) for v in values.values()):
+        raise ProtocolError(E_TYPE, f"reply field 'values' must map names to numbers, got {show(values)}")
+    if not isinstance(obj["status"], str) or not (obj["fallback"] is None or isinstance(obj["fallback"], str)):
+        raise ProtocolError(E_TYPE, "reply fields 'status' (a name) and 'fallback' (a name or null) have wrong types")
+    if not _is_number(obj["latency_us"]):
+        raise ProtocolError(E_TYPE, f"reply field 'latency_us' must be a number, got {show(obj['latency_us'])}")
     return obj
