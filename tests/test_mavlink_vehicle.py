@@ -426,3 +426,33 @@ def test_fence_conversions_and_refusals():
 
 def circle_seq(items, start):
     return [dataclass_replace(it, seq=start + k) for k, it in enumerate(items)]
+
+
+def test_scenario_filter_flying_the_vehicle_through_the_velocity_conversion_stays_safe():
+    """The two pieces fit: the multirotor filter's safe acceleration, sent as the bridge does (``v_sp = v +
+    a_safe/k_v``, 50 Hz), flown by this vehicle's velocity tracking (100 Hz): margin 0, never outside."""
+    from rta_service.zoo import get_scenario
+
+    sc = get_scenario("multirotor", dt=0.02, fence_box=[-40, 40, -40, 40], keep_outs=[[0.0, 15.0, 5.0]],
+                      alt_min=2.0, alt_max=30.0, x0=[0, 0, -10, 0, 0, 0])
+    f, k_v = sc.make_filter("uav1"), sc.options["k_v"]
+    veh = SimVehicle(VehicleConfig(start_airborne=True, start_position=(0, 0, -10)))
+
+    def velocity(v):
+        return setpoint_from_local_ned(VEL_MASK, FRAME_LOCAL_NED, [0] * 3, v, [0] * 3, 0, 0, veh.state.yaw, veh.state.pos)
+
+    veh.setpoint(velocity([0.0, 0.0, 0.0]))
+    assert veh.set_mode("OFFBOARD") == 0
+    worst = np.inf
+    for target in ([0.0, 40.0, -10.0], [100.0, 60.0, -10.0], [30.0, 0.0, 20.0]):  # keep-out, fence corner, ground
+        for _ in range(350):
+            s = veh.state
+            v_des = np.clip(1.5 * (np.array(target) - s.pos), -24, 24)  # an aggressive offboard controller
+            r = f.filter(np.concatenate([s.pos, s.vel]), np.clip(k_v * (v_des - s.vel), [-3, -3, -2], [3, 3, 2]), sc.dt)
+            assert r.status == "ok"
+            veh.setpoint(velocity(s.vel + r.u / k_v))
+            veh.step(0.01)
+            veh.step(0.01)
+            p = veh.state.pos
+            worst = min(worst, math.hypot(p[0], p[1] - 15.0) - 5.0, 40 - abs(p[0]), 40 - abs(p[1]), -p[2] - 2.0)
+    assert 0.0 <= worst < 0.05, worst  # it went right up to a boundary and never past one
