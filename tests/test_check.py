@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -128,3 +129,19 @@ def test_inspection_thrust_limit_halved_is_caught():
     report = _inspection_check(only=("chief_collision", "sun_avoidance"), thrust_limit=0.5)
     assert not report.valid
     assert {c.constraint for c in report.counterexamples} == {"chief_collision", "sun_avoidance"}
+
+
+def test_a_hocbf_is_checked_at_the_row_of_its_last_order_on_states_where_every_order_holds():
+    """ψ0 = 5 − p, ψ1 = −v + ψ0 (α = identity): the row is −u ≥ v − ψ1, so over |u| ≤ 1 the margin is 1 − v + ψ1,
+    negative for v > 1 + ψ1 (a linear α with a bounded input): found, with ψ0, ψ1 ≥ 0 at every counterexample."""
+    di = rta.ControlAffineSystem(lambda x, p: jnp.array([x[1], 0.0]), lambda x, p: jnp.array([[0.0], [1.0]]),
+                                 u_min=-1.0, u_max=1.0)
+    c = rta.Constraint("wall", lambda x, p: 5.0 - x[0], alpha=1.0, relative_degree=2)
+    filt = rta.ExplicitASIF(di, [c])
+    report = rta.check(filt, [-5.0, 0.0], [5.0, 3.0], **FAST)
+    assert not report.valid and report.coverage["region"]["members"] == ["wall", "wall.psi1"]
+    for cx in report.counterexamples:
+        p, v = cx.state
+        psi1 = -v + (5.0 - p)
+        assert 5.0 - p >= 0 and psi1 >= 0 and cx.value == pytest.approx(psi1, abs=1e-9)
+        assert cx.margin == pytest.approx(1.0 - v + psi1, abs=1e-9) and v > 1.0
