@@ -35,6 +35,7 @@ class CheckOptions:
     ascent_steps: int = 100
     out: Path | None = None
     slice_axes: tuple = (0, 1)
+    zoom: float = 1.0
 
 
 def _floats(flag: str, text: str | None):
@@ -63,13 +64,15 @@ def options_from_args(args) -> CheckOptions:
     axes = tuple(int(v) for v in args.slice.split(",")) if args.slice else (0, 1)
     if len(axes) != 2 or axes[0] == axes[1]:
         raise ValueError(f"--slice takes two different state indices, e.g. 0,1; got {args.slice!r}")
+    if not args.zoom >= 1.0:
+        raise ValueError(f"--zoom must be >= 1 (1: the whole box), got {args.zoom}")
     for name in ("samples", "ascent_steps"):
         if getattr(args, name) < (1 if name == "samples" else 0):
             raise ValueError(f"--{name.replace('_', '-')} must be {'>= 1' if name == 'samples' else '>= 0'}")
     return CheckOptions(target=args.target, filter_kind=args.filter_kind, agent=args.agent, scenario_options=sc_opts,
                         low=_floats("--low", args.low), high=_floats("--high", args.high), only=args.only,
                         samples=args.samples, seed=args.seed, band=args.band, ascent_steps=args.ascent_steps,
-                        out=Path(args.out) if args.out else None, slice_axes=axes)
+                        out=Path(args.out) if args.out else None, slice_axes=axes, zoom=args.zoom)
 
 
 def add_commands(sub) -> None:
@@ -93,6 +96,8 @@ def add_commands(sub) -> None:
                    help="descent steps on the margin from the worst states (default 100)")
     p.add_argument("--out", default=None, help="directory for check.json and figures/violation_slice.png")
     p.add_argument("--slice", default=None, metavar="I,J", help="the figure's two state coordinates (default 0,1)")
+    p.add_argument("--zoom", type=float, default=1.0,
+                   help="the figure spans 1/ZOOM of the box around the worst state (default 1: the whole box)")
     p.set_defaults(func=flags.command(options_from_args, main))
 
 
@@ -147,7 +152,7 @@ def main(opts: CheckOptions) -> int:
             opts.out.mkdir(parents=True, exist_ok=True)
             (opts.out / "check.json").write_text(report.to_json(indent=2))
             figure = write_slice_figure(opts.out / "figures" / "violation_slice.png", filt, report,
-                                        axes=opts.slice_axes, labels=labels,
+                                        axes=opts.slice_axes, labels=labels, zoom=opts.zoom,
                                         check_kwargs={k: v for k, v in kw.items() if k not in ("low", "high")})
     except Exception as exc:  # noqa: BLE001 - any failure is an error status, never a pass
         print(f"rta-service check: error: {type(exc).__name__}: {exc}", file=sys.stderr)

@@ -35,9 +35,10 @@ def slice_values(targets, k: int, base, i: int, j: int, lo_i, hi_i, lo_j, hi_j, 
 
 
 def write_slice_figure(path: Path, filt, report, *, target: str | None = None, axes=(0, 1), labels=None,
-                       check_kwargs: dict | None = None, size: int = 121) -> Path:
+                       check_kwargs: dict | None = None, size: int = 121, zoom: float = 1.0) -> Path:
     """Draw the margin of ``target`` (default: the first with a counterexample, else the first) over the slice
-    of coordinates ``axes`` through the worst state the ``report`` found; returns the path written."""
+    of coordinates ``axes`` through the worst state the ``report`` found (the whole box, or ``1/zoom`` of it
+    centred there, for features much smaller than the box); returns the path written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -55,8 +56,13 @@ def write_slice_figure(path: Path, filt, report, *, target: str | None = None, a
     cex = [c for c in report.counterexamples if c.constraint == target]
     base = np.asarray(cex[0].state if cex else report.targets[target]["least_margin_state"], np.float64)
     i, j = axes
-    low, high = report.coverage["region"]["low"], report.coverage["region"]["high"]
-    xi, xj, m, b, mem = slice_values(targets, k, base, i, j, low[i], high[i], low[j], high[j], size)
+    low, high = np.asarray(report.coverage["region"]["low"]), np.asarray(report.coverage["region"]["high"])
+    if not zoom >= 1.0:
+        raise ValueError(f"zoom must be >= 1 (1: the whole box), got {zoom!r}")
+    half = (high - low) / (2.0 * zoom)
+    lo = np.maximum(low, np.minimum(base - half, high - 2 * half))
+    hi = np.minimum(high, lo + 2 * half)
+    xi, xj, m, b, mem = slice_values(targets, k, base, i, j, lo[i], hi[i], lo[j], hi[j], size)
     shown = np.where(mem & np.isfinite(m), m, np.nan)
     finite = shown[np.isfinite(shown)]
     # negative margins in full, positive ones up to their 95th percentile (the barrier rows grow without bound
