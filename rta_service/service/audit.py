@@ -128,7 +128,7 @@ class AuditLog:
             self._drop({rec[2]: 1}, "audit log closed" if self._closed else f"audit queue full ({MAX_PENDING} records)")
             return
         q.append(rec)
-        if len(q) >= self._flush_records:
+        if len(q) >= self._flush_records and not self._wake.is_set():  # is_set: a read; set(): a lock and a notify
             self._wake.set()
 
     # ------------------------------------------------------------------ lifecycle
