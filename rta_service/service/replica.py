@@ -182,7 +182,8 @@ class ReplicaElection:
     ``on_promote(term)`` runs when this replica starts leading (its claim is declared already),
     ``on_demote()`` when it stops (before its claim is withdrawn); both on the election's own
     thread, one at a time, never on a Zenoh callback thread. :meth:`start` returns once the first
-    decision after the settle time is applied (a lone replica leads by then).
+    decision after the settle time is applied (a lone replica with a link, e.g. to a router, leads
+    by then; a lone peer with no link yet stands by until something connects).
     """
 
     def __init__(self, session: Any, keys: ServiceKeys, on_promote: Callable[[int], None],
@@ -256,6 +257,7 @@ class ReplicaElection:
             self.election.join(me)
             self._settle_at = max(self._settle_at, time.monotonic() + self.settle_s)
         self._member_token = live.declare_token(self.keys.member(me.rank, me.zid))
+        self._last_wake = time.monotonic()  # the start-up query's time is no freeze
         self._thread = threading.Thread(target=self._run, name="rta-replica-election", daemon=True)
         self._thread.start()
         if not self._ready.wait(self.settle_s + timeout):
