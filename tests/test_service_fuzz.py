@@ -131,6 +131,7 @@ def _with_literal(msg: dict, field: str, literal: str, index: int | None) -> byt
 def _field_case(target: str, rng: random.Random) -> tuple[str, bytes, str | None, str | None]:
     """One field of a valid message made wrong: (kind, payload, encoding, expected code)."""
     msg = _base(target, rng)
+    # (a state's optional "shared" is drawn half as often as the other fields)
     name, kind, lengths = rng.choice([f for f in FIELDS[target] if target != "state" or f[0] != "shared" or rng.random() < 0.5])
     how = rng.choice(["type", "missing", "length", "element", "nonfinite", "beyond", "range", "regression", "dt"])
     code = P.E_VERSION if kind == "version" else P.E_TYPE
