@@ -108,6 +108,8 @@ class Peer:
         if key is not None:
             self.conn.setup_signing(key, sign_outgoing=True)
         self.vehicle = vehicle
+        self.telemetry = threading.Event()  # cleared: the vehicle goes silent (stale state at the bridge)
+        self.telemetry.set()
         self.x = np.array(x0, np.float64)
         self.v_sp = np.zeros(3)
         self.k_v, self.a_max = k_v, a_max
@@ -137,7 +139,7 @@ class Peer:
                     self.received.append((time.monotonic(), m))
                     if self.vehicle and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and m.type_mask & 0b111000 == 0:
                         self.v_sp = np.array([m.vx, m.vy, m.vz])
-            if self.vehicle:
+            if self.vehicle and self.telemetry.is_set():
                 with self.lock:
                     a = np.clip(self.k_v * (self.v_sp - self.x[3:]), -self.a_max, self.a_max)
                     if np.all(np.isfinite(a)):

@@ -274,6 +274,42 @@ def test_global_setpoints(rig):
     assert any("refused no_home" in m.text for m in gcs.messages("STATUSTEXT", t))
 
 
+def _stream(gcs, v: float, seconds: float):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        gcs.send(velocity(v))
+        time.sleep(0.02)
+
+
+def test_offboard_stream_lost_holds(rig):
+    gcs, autopilot, br = rig
+    _stream(gcs, 0.2, 0.3)
+    t_last = time.monotonic()
+    time.sleep(1.2)
+    after = autopilot.timed("SET_POSITION_TARGET_LOCAL_NED")
+    late = [(tt, m) for tt, m in after if tt > t_last + 0.5 + 0.1]  # past the offboard timeout
+    assert len(late) >= 20 and all((m.vx, m.vy, m.vz) == (0.0, 0.0, 0.0) for _, m in late)  # a hold stream
+    assert any("offboard stream lost" in m.text for m in gcs.messages("STATUSTEXT", t_last))
+
+
+def test_stale_state_holds(rig):
+    gcs, autopilot, br = rig
+    _stream(gcs, 0.2, 0.3)
+    autopilot.telemetry.clear()  # the vehicle goes silent
+    try:
+        t_quiet = time.monotonic()
+        _stream(gcs, 0.2, 0.8)
+        late = [m for tt, m in autopilot.timed("SET_POSITION_TARGET_LOCAL_NED") if tt > t_quiet + 0.2 + 0.1]
+        assert late and all((m.vx, m.vy, m.vz) == (0.0, 0.0, 0.0) for m in late)  # the setpoints kept coming
+        assert any("no fresh LOCAL_POSITION_NED" in m.text for m in gcs.messages("STATUSTEXT", t_quiet))
+    finally:
+        autopilot.telemetry.set()
+    time.sleep(0.3)
+    t_back = time.monotonic()
+    _stream(gcs, 0.2, 0.3)  # state again: the setpoints pass again
+    assert [m for m in _setpoints(autopilot, t_back) if abs(m.vx - 0.2) < 1e-6]
+
+
 # ---------------------------------------------------------------------------------------------- signing
 def _key(path, seed: int) -> tuple[str, bytes]:
     key = bytes((seed * 37 + i * 11) & 0xFF for i in range(32))
