@@ -16,6 +16,8 @@ Every key is checked at start-up; an error names the offending key, e.g.
     [filter]
     kind = "explicit_asif"
     options = {}
+    # factory = "mypkg.safety:make"  # instead of [scenario] and kind: serve the filters make(**options)
+    #                                # returns (docs/tutorial.md; options are its keyword arguments)
 
     [agents]
     names = ["deputy1", "deputy2"]   # default: all of the scenario's agents
@@ -68,6 +70,8 @@ KEEP_ALIVE_RANGE = (1, 10)  # keep-alives per lease (Zenoh's advice: 4, i.e. a l
 ZENOH_LEASE_KEY = "transport/link/tx/lease"  # the zenoh config keys (eclipse-zenoh 1.x, DEFAULT_CONFIG.json5)
 ZENOH_KEEP_ALIVE_KEY = "transport/link/tx/keep_alive"
 SHARED_PART = "shared"  # the name of the shared state entries (Scenario.shared_slice) as a part
+FILTER_FACTORY_PREFIX = "filter:"  # ServiceConfig.scenario "filter:pkg.mod:make": a filter factory (filter_source.py)
+FILTER_FACTORY_KIND = "factory"  # ServiceConfig.filter_kind while a filter factory is served
 
 
 class ConfigError(ValueError):
@@ -143,7 +147,7 @@ class ServiceConfig:
 _SECTIONS = {
     "service": {"name", "warmup", "watchdog_period"},
     "scenario": {"name", "factory", "options"},
-    "filter": {"kind", "options"},
+    "filter": {"kind", "options", "factory"},
     "agents": {"names", "deadline", "deadlines", "part_deadlines"},
     "fail_safe": {"kind"},
     "zenoh": {"mode", "listen", "connect", "multicast_scouting", "connect_timeout_ms", "lease_ms", "keep_alive", "extra",
@@ -238,10 +242,20 @@ def from_dict(data: dict[str, Any], base: ServiceConfig | None = None) -> Servic
     if "options" in sc:
         cfg.scenario_options = _table("scenario.options", sc["options"])
     fl = data.get("filter", {})
-    if "kind" in fl:
-        cfg.filter_kind = _str("filter.kind", fl["kind"])
-    if "options" in fl:
-        cfg.filter_options = _table("filter.options", fl["options"])
+    if "factory" in fl:  # serve a user's filters (filter_source.py): the factory stands for the scenario
+        f = _str("filter.factory", fl["factory"])
+        if ":" not in f:
+            raise ConfigError("filter.factory", f"must be 'package.module:function', got {f!r}")
+        if sc or "kind" in fl:
+            raise ConfigError("filter.factory", "the factory's filters are served as they are: "
+                                                "give no [scenario] and no filter.kind with it")
+        cfg.scenario, cfg.filter_kind = FILTER_FACTORY_PREFIX + f, FILTER_FACTORY_KIND
+        cfg.scenario_options = _table("filter.options", fl.get("options", {}))  # the factory's keyword arguments
+    else:
+        if "kind" in fl:
+            cfg.filter_kind = _str("filter.kind", fl["kind"])
+        if "options" in fl:
+            cfg.filter_options = _table("filter.options", fl["options"])
     ag = data.get("agents", {})
     if "names" in ag:
         cfg.agents = _strlist("agents.names", ag["names"])
