@@ -298,8 +298,6 @@ def test_a_desired_is_filtered_against_the_state_sent_before_it(flt):
     assert stale == [], f"{len(stale)} of {n} desired commands were filtered against an older state: {stale[:10]}"
 
 
-@pytest.mark.xfail(strict=True, reason="host.py (engineer B) records a desired's seq as the watchdog's before the seq rules "
-                   "refuse it; the one-line fix is in engineer C's report")
 def test_a_refused_desired_does_not_become_the_watchdogs_seq():
     """docs/protocol.md: a refused message changes no bookkeeping, and the watchdog's fail-safe carries
     the last desired seq: a desired refused as a regression must not become it."""

@@ -280,7 +280,6 @@ class ServiceHost:
                 raise P.ProtocolError(P.E_UNKNOWN_AGENT, f"agent {agent!r} is not served here")
             cmd = P.parse_desired(P.loads(payload, enc), self.control_dim)
             self.watchdog.arm(agent)
-            self._last_desired_seq[agent] = cmd.seq
             x = self.assembler.full_state()
             now = time.monotonic()
             with rt.lock:
@@ -301,6 +300,7 @@ class ServiceHost:
                     self._record(AF.FAIL_SAFE, AF.OP_DESIRED, agent, cmd.seq, cmd.t, xs, cmd.u_des, cmd.dt, reply)
                 else:
                     reply = self._run_filter(rt, cmd.seq, cmd.t, x, cmd.u_des, cmd.dt, None, t0, AF.OP_DESIRED)
+            self._last_desired_seq[agent] = cmd.seq  # only an accepted desired: a refused one changes nothing
             self._publish_safe(agent, reply, enc, cmd.strict_json)
             return reply
         except P.ProtocolError as exc:
