@@ -28,13 +28,13 @@ def ep(port: int) -> str:
 class Proc:
     """A CLI subprocess whose stdout is collected by a thread."""
 
-    def __init__(self, args: list[str], log_dir):
+    def __init__(self, args: list[str], log_dir, env: dict[str, str] | None = None):
         self.args = args
         self.lines: list[str] = []
         self._cv = threading.Condition()
         self.err_path = os.path.join(str(log_dir), f"proc-{os.getpid()}-{id(self)}.err")
         self._err = open(self.err_path, "w")
-        env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu", **(env or {}))
         self.p = subprocess.Popen([sys.executable, "-m", "rta_service.cli", *args], stdout=subprocess.PIPE,
                                   stderr=self._err, text=True, env=env)
         self._t = threading.Thread(target=self._read, daemon=True)
@@ -61,7 +61,8 @@ class Proc:
                 self._cv.wait(min(left, 0.2))
 
     def stderr(self) -> str:
-        self._err.flush()
+        if not self._err.closed:  # still running (after stop() the file is closed and complete)
+            self._err.flush()
         with open(self.err_path) as fh:
             return fh.read()[-3000:]
 
@@ -82,3 +83,9 @@ class Proc:
 
 def serve(tmp, port, *extra, scenario=DEMO) -> Proc:
     return Proc(["serve", "--scenario", scenario, "--listen", ep(port), *extra], tmp)
+
+
+def with_path(*dirs) -> dict[str, str]:
+    """An environment for :class:`Proc` whose ``PYTHONPATH`` starts with ``dirs`` (a test's own modules)."""
+    old = os.environ.get("PYTHONPATH")
+    return {"PYTHONPATH": os.pathsep.join([str(d) for d in dirs] + ([old] if old else []))}

@@ -27,13 +27,31 @@ def build_config(args) -> ServiceConfig:
     from rta_service.service import config as C
 
     cfg = C.load(args.config) if args.config else ServiceConfig()
+    factory = getattr(args, "filter_factory", None)
+    if factory and args.scenario:
+        raise ConfigError("--filter", "give either --scenario or --filter (a filter factory), not both")
+    was_factory = cfg.filter_kind == C.FILTER_FACTORY_KIND
     if args.scenario:
         cfg.scenario = args.scenario
+        if was_factory:  # the config's [filter] factory is replaced by a scenario: its kind and options go too
+            cfg.filter_kind, cfg.scenario_options = "explicit_asif", {}
+    if factory:
+        if ":" not in factory:
+            raise ConfigError("--filter", f"must be 'package.module:function', got {factory!r}")
+        if args.filter_kind:
+            raise ConfigError("--filter-kind", "the factory's filters are served as they are: give no --filter-kind")
+        if not was_factory:  # a [scenario]'s options are not the factory's keyword arguments
+            cfg.scenario_options, cfg.filter_options = {}, {}
+        cfg.scenario, cfg.filter_kind = C.FILTER_FACTORY_PREFIX + factory, C.FILTER_FACTORY_KIND
     if cfg.scenario is None:
-        raise ConfigError("scenario", "no scenario: give --scenario or [scenario] name/factory in the config")
+        raise ConfigError("scenario", "no scenario: give --scenario, --filter, or [scenario] name/factory or "
+                                      "[filter] factory in the config")
     if args.service_name is not None:
         cfg.name = flags.service_name("--service-name", args.service_name)
     if args.filter_kind:
+        if cfg.filter_kind == C.FILTER_FACTORY_KIND:
+            raise ConfigError("--filter-kind", "the config's [filter] factory's filters are served as they are: "
+                                               "give no --filter-kind")
         cfg.filter_kind = args.filter_kind
     if args.agents:
         cfg.agents = [a for a in args.agents.split(",") if a]
@@ -133,7 +151,10 @@ def main(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
         try:
             scenario = load_scenario(cfg.scenario, cfg.scenario_options)
         except ScenarioError as exc:
-            raise ConfigError("scenario", str(exc)) from None
+            from rta_service.service.config import FILTER_FACTORY_PREFIX
+
+            raise ConfigError("filter.factory" if cfg.scenario.startswith(FILTER_FACTORY_PREFIX) else "scenario",
+                              str(exc)) from None
         from rta_service.service.server import RTAServer, serve_forever
 
         try:
@@ -195,6 +216,9 @@ def add_commands(subparsers) -> None:
     p = subparsers.add_parser("serve", help="serve RTA filters over Zenoh",
                               description="Serve one safety filter per agent of a scenario over Zenoh (protocol: docs/protocol.md).")
     p.add_argument("--scenario", help="registered scenario name, or 'package.module:function' returning a scenario")
+    p.add_argument("--filter", dest="filter_factory", metavar="MODULE:FUNCTION",
+                   help="serve your own filters: 'package.module:function' returning a filter, a mapping agent -> "
+                        "filter, a TeamFilter or a ServedFilters (docs/tutorial.md); instead of --scenario")
     p.add_argument("--config", help="TOML config file (see rta_service/service/config.py)")
     flags.add_service_name(p)
     flags.add_filter_kind(p, default=None, registered_only=False)

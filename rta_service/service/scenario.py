@@ -3,7 +3,9 @@
 The service depends only on the :class:`Scenario` protocol below, never on
 the zoo's internals. A scenario is named either by a zoo name
 (``rta_service.zoo.get_scenario(name, **options)``) or by a
-``"package.module:function"`` factory that returns a scenario.
+``"package.module:function"`` factory that returns a scenario, or, prefixed
+``"filter:"``, by a filter factory whose filters are served as they are
+(``rta-service serve --filter pkg.mod:make``; :mod:`~rta_service.service.filter_source`).
 """
 
 from __future__ import annotations
@@ -41,7 +43,14 @@ class ScenarioError(ValueError):
 def load_scenario(spec: str, options: dict[str, Any] | None = None) -> Scenario:
     """Resolve a zoo name or a ``module:function`` factory to a scenario."""
     options = dict(options or {})
-    if ":" in spec:
+    if spec.startswith("filter:"):  # a filter factory (serve --filter, [filter] factory)
+        from rta_service.service.filter_source import FilterFactoryError, load_filter_factory
+
+        try:
+            scenario = load_filter_factory(spec, options)
+        except FilterFactoryError as exc:
+            raise ScenarioError(str(exc)) from exc
+    elif ":" in spec:
         mod_name, _, fn_name = spec.partition(":")
         try:
             module = importlib.import_module(mod_name)
