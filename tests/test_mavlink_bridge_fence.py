@@ -36,7 +36,10 @@ def vehicle(tmp_path_factory):
         proc.stop()
 
 
-def _bridge(tmp, *args) -> Process:
+def _bridge(tmp, *args, cli: bool = False) -> Process:
+    """``rta-mavlink-bridge ARGS`` (the console script's module), or with ``cli`` ``rta-service bridge mavlink ARGS``."""
+    if cli:
+        return Process("rta_service.cli", ["bridge", "mavlink", *args], tmp)
     return Process("rta_mavlink.bridge_cli", list(args), tmp)
 
 
@@ -60,11 +63,12 @@ def test_service_config_written_from_the_vehicles_fence(vehicle, tmp_path):
 
 
 def test_bridge_refuses_a_service_whose_fence_is_not_the_vehicles(vehicle, tmp_path):
+    """Through ``rta-service bridge mavlink``: the same flags, the same exit status."""
     port, _ = vehicle
     cfg = tmp_path / "svc.toml"
     cfg.write_text(fence_download.service_config_text({"fence_polygon": POLYGON, "keep_outs": [[10.0, 9.0, 4.0]]}))
     p = _bridge(tmp_path, "--autopilot", f"udpin:127.0.0.1:{port}", "--offboard", f"udpout:127.0.0.1:{free_udp_port()}",
-                "--service-config", str(cfg), "--fence", "vehicle", "--connect", "tcp/127.0.0.1:1")
+                "--service-config", str(cfg), "--fence", "vehicle", "--connect", "tcp/127.0.0.1:1", cli=True)
     assert p.p.wait(60) == 2
     err = p.stderr()
     assert "the vehicle's fence is not the service's" in err and "keep_outs" in err, err

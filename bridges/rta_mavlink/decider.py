@@ -59,6 +59,18 @@ class ServiceDecider:
             self.client.close()
             raise
         self._t0 = time.monotonic()
+        import zenoh
+
+        from rta_service.service import protocol as P
+
+        self._P = P
+        # express: each message leaves at once instead of waiting for a batch (a setpoint is latency-bound;
+        # 50 Hz per vehicle is far from any throughput limit). REAL_TIME priority for the same reason.
+        enc = zenoh.Encoding(P.JSON)
+        opts = {"encoding": enc, "express": True, "priority": zenoh.Priority.REAL_TIME}
+        self._state_pub = self.client.session.declare_publisher(self.client.keys.state(agent), **opts)
+        self._desired_pub = self.client.session.declare_publisher(self.client.keys.desired(agent), **opts)
+        self._enc = enc
         self._cv = threading.Condition()
         self._replies: dict[int, FilterReply] = {}
         self._waiting: int | None = None
@@ -95,7 +107,8 @@ class ServiceDecider:
         return time.monotonic() - self._t0
 
     def publish_state(self, x: np.ndarray) -> None:
-        self.client.publish_state(self.agent, self.now(), x)
+        msg = {"v": self._P.PROTOCOL_VERSION, "t": self.now(), "x": [float(e) for e in x]}
+        self._state_pub.put(self._P.dumps(msg, self._P.JSON), encoding=self._enc)
 
     def _on_safe(self, reply: FilterReply) -> None:
         with self._cv:
@@ -112,7 +125,8 @@ class ServiceDecider:
             self._replies.clear()
             seq = self.client.next_seq(self.agent)
             self._waiting = seq
-        self.client.publish_desired(self.agent, u_des, dt, self.now(), seq=seq)
+        msg = {"v": self._P.PROTOCOL_VERSION, "seq": seq, "t": self.now(), "u_des": [float(e) for e in u_des], "dt": float(dt)}
+        self._desired_pub.put(self._P.dumps(msg, self._P.JSON), encoding=self._enc)
         end = time.monotonic() + wait
         with self._cv:
             while seq not in self._replies:
@@ -130,4 +144,9 @@ class ServiceDecider:
         return reply
 
     def close(self) -> None:
+        for pub in (self._state_pub, self._desired_pub):
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be gone already
+                pass
         self.client.close()
