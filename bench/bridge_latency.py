@@ -75,7 +75,7 @@ class Autopilot:
                 self.conn.mav.attitude_send(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
                 n += 1
                 next_telemetry = t0 + n * 0.02
-            self.conn.select(max(0.0, min(0.002, next_telemetry - time.monotonic())))
+            self.conn.select(max(0.0, next_telemetry - time.monotonic()))  # wakes on a setpoint or for telemetry
 
     def close(self):
         self._stop.set()
