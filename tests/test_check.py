@@ -62,12 +62,12 @@ def test_the_implicit_backup_that_cannot_stop_in_time_is_a_counterexample():
     sc = get_scenario("integrator", dim=1, u_max=0.25)
     filt = sc.make_filter("agent", "implicit_asif")
     region = scenario_region(sc, filt)
-    report = rta.check(filt, region.low, region.high, dt=sc.dt, **FAST)
+    report = rta.check(filt, region.low, region.high, dt=sc.dt, extend=1, **FAST)  # 6 s more: enough to stop
     assert not report.valid and report.kind == "implicit" and report.exit_status == 1
     worst = min(report.counterexamples, key=lambda c: c.margin)
     assert worst.margin < -0.05  # metres past the wall, after the horizon
     # the filter's own test passes there: its horizon is safe, the extension is not
-    xs = filt.model.rollout(np.asarray(worst.state), filt.backup, filt.init().c, 4 * filt.backup_window, sc.dt).xs
+    xs = filt.model.rollout(np.asarray(worst.state), filt.backup, filt.init().c, 2 * filt.backup_window, sc.dt).xs
     wall = np.minimum(5.0 - np.asarray(xs)[:, 0], 5.0 + np.asarray(xs)[:, 0])
     assert wall[: filt.backup_window + 1].min() >= 0 > wall.min()
 
