@@ -54,9 +54,11 @@ def write_slice_figure(path: Path, filt, report, *, target: str | None = None, a
         raise ValueError(f"no target {target!r} in the check; targets: {names}")
     k = names.index(target)
     cex = [c for c in report.counterexamples if c.constraint == target]
-    base = np.asarray(cex[0].state if cex else report.targets[target]["least_margin_state"], np.float64)
     i, j = axes
     low, high = np.asarray(report.coverage["region"]["low"]), np.asarray(report.coverage["region"]["high"])
+    least = report.targets[target]["least_margin_state"]
+    # through the worst counterexample, else the least margin found, else (no member state at all) the box's centre
+    base = np.asarray(cex[0].state if cex else least if least is not None else (low + high) / 2, np.float64)
     if not zoom >= 1.0:
         raise ValueError(f"zoom must be >= 1 (1: the whole box), got {zoom!r}")
     half = (high - low) / (2.0 * zoom)
