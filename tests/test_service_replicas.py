@@ -10,7 +10,8 @@ and filter, ``--lease-ms 300``), behind an ``rta-service router`` and among peer
 2. a SIGSTOPped standby does not slow the leader's client, and comes back as a standby;
 3. a SIGSTOPped leader: the standby answers within a gap bounded by the lease, with a new term and
    the filter state of a reset (the demo filter's latch is gone); the resumed old leader stands by;
-4. a killed (-9) leader: the same, faster; a restarted replica joins as a standby;
+4. a killed (-9) leader: the same, faster; the new leader's stream gives the fail-safe until every
+   state part is sent again; a restarted replica joins as a standby;
 5. the same exactly-once and kill failover among two peers (a lone peer leads for a client-mode session).
 """
 
@@ -377,9 +378,54 @@ def test_sigstopped_leader_the_standby_takes_over_and_the_resumed_one_stands_by(
     _assert_exactly_one_decides(routed, c, n=5)
 
 
+def _publish_parts(c, t: float) -> None:
+    for a in SC.agents:
+        c.publish_state(a, t, X0[SC.agent_slices[a]], shared=X0[SC.shared_slice])
+
+
+def _safe_for(got: list, lock, seq: int, ok: bool, timeout: float = 3.0):
+    """The ``safe`` messages with desired ``seq`` (the watchdog's carry the last desired seq too): the
+    decided ones (``ok``), else every one."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        with lock:
+            hit = [r for r in got if r.seq == seq and (r.status == "ok" or not ok)]
+        if hit:
+            return hit
+        time.sleep(0.02)
+    raise AssertionError(f"no safe message for desired seq {seq}: {[(r.seq, r.fallback) for r in got]}")
+
+
 def test_killed_leader_the_standby_takes_over_and_a_restarted_replica_stands_by(routed):
     c = routed.client
+    _publish_parts(c, float(next(SEQ)))  # the old leader holds every state part
+    time.sleep(0.1)
     leader, standby = _failover(routed, c, _kill, KILL_GAP_S)
+    # streaming after the failover: the new leader holds no fresh state part (none it heard as a standby;
+    # those of an earlier term of its own are past their deadline): a fail-safe until every part is sent
+    # again, then it decides
+    got, lock = [], threading.Lock()
+
+    def on_safe(r):
+        with lock:
+            got.append(r)
+
+    new_zid = routed.statuses(c)[standby.p.pid]["replica"]["zid"]
+    c.subscribe_safe("agent1", on_safe)
+    time.sleep(0.3)
+    t, k = float(next(SEQ)), next(SEQ)
+    c.publish_desired("agent1", SAFE_U, SC.dt, t=t, seq=k)
+    first = _safe_for(got, lock, k, ok=False)
+    assert first[0].status == "fail_safe" and first[0].replica == new_zid, first[0]
+    assert first[0].fallback in ("no_state", "watchdog", "stale_state"), first[0]
+    assert all(r.status == "fail_safe" for r in first), first  # never decided from the old leader's parts
+    _publish_parts(c, t + 0.01)
+    time.sleep(0.2)
+    k = next(SEQ)
+    c.publish_desired("agent1", SAFE_U, SC.dt, t=t + 0.02, seq=k)
+    decided = _safe_for(got, lock, k, ok=True)
+    assert [(r.fallback, r.replica) for r in decided] == [(None, new_zid)]
+    c.reset()  # disarm the new leader's watchdog
     leader.p.wait(10)
     routed.replicas.remove(leader)
     fresh = routed.add()
