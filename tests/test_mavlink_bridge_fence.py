@@ -73,3 +73,13 @@ def test_bridge_refuses_a_service_whose_fence_is_not_the_vehicles(vehicle, tmp_p
     err = p.stderr()
     assert "the vehicle's fence is not the service's" in err and "keep_outs" in err, err
     p.stop()
+
+
+def test_an_unreadable_key_is_a_usage_error_before_any_connection(tmp_path):
+    bad = tmp_path / "short.key"
+    bad.write_text("abcd")
+    p = _bridge(tmp_path, "--autopilot", f"udpin:127.0.0.1:{free_udp_port()}", "--offboard",
+                f"udpout:127.0.0.1:{free_udp_port()}", "--autopilot-key", str(bad), "--connect", "tcp/127.0.0.1:1")
+    assert p.p.wait(30) == 2  # at once: no 30 s wait for a service
+    assert "--autopilot-key" in p.stderr() and "64 hexadecimal digits" in p.stderr()
+    p.stop()

@@ -156,7 +156,7 @@ def main(run: RunOptions, stop: threading.Event | None = None) -> int:
     from rta_mavlink import fence_download, geometry
     from rta_mavlink.bridge import Bridge
     from rta_mavlink.decider import ServiceDecider, ServiceMismatch
-    from rta_mavlink.mavlink_io import Link, LinkError
+    from rta_mavlink.mavlink_io import Link, LinkError, read_key
 
     if stop is None:
         stop = threading.Event()
@@ -164,6 +164,9 @@ def main(run: RunOptions, stop: threading.Event | None = None) -> int:
             signal.signal(sig, lambda *_: stop.set())
     o = run.bridge
     try:
+        for spec in (o.offboard, o.autopilot):  # an unreadable key is said before any connection is tried
+            if spec.key_file:
+                read_key(spec.key_file, f"--{spec.name}-key")
         if run.write_service_config:
             link = Link(o.autopilot)
             try:
