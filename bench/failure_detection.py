@@ -123,12 +123,18 @@ def router(args) -> dict:
         with RTAClient(connect=[ep(rport)], mode="client", timeout=args.timeout) as c:
             c.wait_ready(30)
             end = time.monotonic() + 10
-            while time.monotonic() < end:
+            standby_pid = None
+            while time.monotonic() < end and standby_pid is None:
                 try:
-                    if len(c.status_all(timeout=1.0)) == 2:
-                        break
+                    sts = c.status_all(timeout=1.0)
                 except RTAError:
-                    pass
+                    continue
+                # the survivor must be the leader: signal the standby (only the leader decides)
+                roles = {st["instance"]["pid"]: (st.get("replica") or {}).get("role") for st in sts}
+                if len(sts) == 2 and sorted(map(str, roles.values())) == ["leader", "standby"]:
+                    standby_pid = next(pid for pid, role in roles.items() if role == "standby")
+            if standby_pid is None:
+                raise SystemExit("failure_detection: the two replicas did not settle on a leader and a standby")
             period = 1.0 / args.rate
             windows: dict[int, dict] = {}
             t0 = time.monotonic()
@@ -136,7 +142,7 @@ def router(args) -> dict:
             k = 0
             while (now := time.monotonic() - t0) < args.before + args.after:
                 if not hit and now >= args.before:
-                    os.kill(reps[0].pid, getattr(signal, "SIG" + args.signal))
+                    os.kill(standby_pid, getattr(signal, "SIG" + args.signal))
                     hit = True
                 a = time.monotonic()
                 try:

@@ -21,7 +21,8 @@ calls the host's ``handle_filter`` / ``handle_state`` / ``handle_desired``, and
 implements :class:`~rta_service.service.host.Outlet` for the safe commands the
 host publishes on its own (see :mod:`rta_service.service.host`).
 
-The other modules: ``protocol`` (pure message codecs and validation, shared by
+The other modules: ``replica`` (the election: only the leading replica decides), ``audit`` and
+``audit_format`` (the decision audit log), ``replay`` (``rta-service replay``), ``protocol`` (pure message codecs and validation, shared by
 service and client), ``layout`` (the status reply's state layout), ``config`` (TOML configuration), ``scenario`` (the
 scenario protocol the service needs), ``client`` (the Python client,
 :class:`~rta_service.service.client.RTAClient`), ``router`` (a Python Zenoh

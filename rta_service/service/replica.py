@@ -315,7 +315,7 @@ class ReplicaElection:
                 self.election.promoted(d.term)
                 self._claim_token, self._since = token, time.monotonic()
                 self.promotions += 1
-            log.warning("replica %s leads (term %d)", self.zid, d.term)
+            log.info("replica %s leads (term %d)", self.zid, d.term)
             try:
                 self.on_promote(d.term)
             except BaseException:  # a claim nobody decides under would keep every standby waiting
