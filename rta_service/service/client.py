@@ -44,6 +44,7 @@ import numpy as np
 from rta_service.service import protocol as P
 from rta_service.service.config import DEFAULT_LEASE_MS, apply_lease, check_lease_ms
 from rta_service.service.keyexpr import ServiceKeys
+from rta_service.service.team_requests import parse_team_reply, team_request
 
 
 class RTAError(Exception):
@@ -91,6 +92,20 @@ class FilterReply:
         return cls(int(obj["seq"]), np.asarray(obj["u"], dtype=np.float64), bool(obj["intervening"]),
                    tuple(obj["active"]), dict(obj["values"]), str(obj["status"]), obj["fallback"],
                    float(obj["latency_us"]), obj, replica, term)
+
+
+@dataclass(frozen=True)
+class TeamReply:
+    """A team request's answer (docs/protocol.md, "Team requests"): per agent a reply or an error."""
+
+    seq: int
+    replies: dict  # agent -> FilterReply (its decision, or its service fail-safe)
+    errors: dict  # agent -> RTARequestError (that agent's request was refused; the others' stand)
+    vmapped: int  # how many agents the service's vmapped team program decided
+    latency_us: float
+    raw: dict
+    replica: str | None = None
+    term: int | None = None
 
 
 def _decider(attachment: bytes | None) -> tuple[str | None, int | None]:
@@ -279,6 +294,36 @@ class RTAClient:
         """Send a pre-encoded request body (tests use it to send malformed requests)."""
         out, enc, att = self._query(self.keys.filter(agent), payload, self.timeout if timeout is None else timeout, encoding)
         return FilterReply.from_message(self._decode(out, enc), att)
+
+    def filter_team(self, u_des: dict, x, dt: float, t: float | None = None, seq: int | None = None,
+                    seqs: dict | None = None, timeout: float | None = None) -> TeamReply:
+        """One team request: ``u_des`` agent -> desired command, one full state ``x`` for all. ``seq``
+        defaults to one past the highest of the agents' counters (each agent's seq rules are its own),
+        ``seqs`` gives an agent its own; ``t`` defaults to wall time."""
+        if seq is None:
+            seq = max(self._seq.get(a, -1) for a in u_des) + 1
+        seqs = dict(seqs or {})
+        for a in u_des:
+            self._seq[a] = max(self._seq.get(a, -1), int(seqs.get(a, seq)))
+        t = time.time() if t is None else float(t)
+        msg = team_request(int(seq), t, x, u_des, dt, seqs)
+        body = P.dumps(msg, self.encoding)
+        return self.filter_team_raw(body, list(u_des), timeout=timeout)
+
+    def filter_team_raw(self, payload: bytes, agents: list[str], timeout: float | None = None, encoding=None) -> TeamReply:
+        """Send a pre-encoded team request body; ``agents``: those the reply must answer (fail closed)."""
+        out, enc, att = self._query(self.keys.team_filter, payload, self.timeout if timeout is None else timeout, encoding)
+        obj = self._decode(out, enc)
+        entries = parse_team_reply(obj, agents)
+        replica, term = _decider(att)
+        replies, errors = {}, {}
+        for a, e in entries.items():
+            if "error" in e:
+                errors[a] = RTARequestError(e["error"], str(e.get("message", "")))
+            else:
+                replies[a] = FilterReply.from_message(e, att)
+        return TeamReply(int(obj["seq"]), replies, errors, int(obj.get("vmapped", 0)), float(obj.get("latency_us", 0.0)),
+                         obj, replica, term)
 
     def status(self, timeout: float | None = None) -> dict:
         out, enc, _ = self._query(self.keys.status, None, self.timeout if timeout is None else timeout)

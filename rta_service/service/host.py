@@ -226,6 +226,16 @@ class ServiceHost:
             self._record_refused(AF.OP_FILTER, agent, req, P.E_INTERNAL, f"{type(exc).__name__}: {exc}")
             return False, P.error_payload(P.E_INTERNAL, f"{type(exc).__name__}: {exc}", enc), enc
 
+    def handle_team_filter(self, payload: bytes, encoding: Any) -> tuple[bool, bytes, str]:
+        """Serve one team request (several agents, one query; :mod:`~rta_service.service.team_requests`):
+        (ok, reply bytes, encoding); not ok: the whole request was refused. Never raises."""
+        team = self.__dict__.get("team_requests")
+        if team is None:  # built at the first team request; setdefault: one per host, whatever thread
+            from rta_service.service.team_requests import TeamRequests
+
+            team = self.__dict__.setdefault("team_requests", TeamRequests(self))
+        return team.handle(payload, encoding)
+
     def _record_refused(self, op: str, agent: str, req, code: str, message: str) -> None:
         """A refused request's record: its fields as far as it was decoded (``req``: None before)."""
         if req is None:

@@ -5,6 +5,7 @@ the two sides name the same keys by construction (the table in
 ``docs/protocol.md``, "Keys")::
 
     rta/<svc>/<agent>/filter    queryable       one decision (request/reply)
+    rta/<svc>/team/filter       queryable       several agents' decisions in one query (team request)
     rta/<svc>/<agent>/state     subscribed      streaming: the agent's part of the state
     rta/<svc>/<agent>/desired   subscribed      streaming: a desired command
     rta/<svc>/<agent>/safe      published       streaming: the filtered (or fail-safe) command
@@ -32,6 +33,7 @@ ROOT = "rta"  # the first chunk of every key
 ANY_AGENT = "*"  # the agent chunk of the service's declarations: one per key kind, not per agent
 
 _AGENT_CHUNK = 2  # rta / <svc> / <agent> / ...
+TEAM = "team"  # rta / <svc> / team / filter: the team request's key (so no agent may be named "team")
 _MEMBER = "replica"  # rta / <svc> / replica / <rank> / <zid>: five chunks, never a per-agent key (four)
 _LEADER = "leader"  # rta / <svc> / leader / <term> / <rank> / <zid>
 
@@ -66,6 +68,11 @@ class ServiceKeys:
         return f"{self.prefix}/{agent}/reset"
 
     # ---------------------------------------------------------------- whole service
+    @property
+    def team_filter(self) -> str:
+        """The team request's key: it matches the per-agent ``*/filter`` declaration too (see :func:`is_team`)."""
+        return f"{self.prefix}/{TEAM}/filter"
+
     @property
     def reset(self) -> str:
         return f"{self.prefix}/reset"
@@ -113,6 +120,13 @@ def is_wildcard(key: Any) -> bool:
     queryables too: the service answers it only with its status and never lets it change state
     (no filter step, no reset) nor reach a per-agent handler (docs/protocol.md, "Keys")."""
     return "*" in str(key)
+
+
+def is_team(key: Any) -> bool:
+    """Whether a concrete key is the team request's (``rta/<svc>/team/filter``): the per-agent filter
+    queryable, declared on ``rta/<svc>/*/filter``, receives it too and leaves it to the team one."""
+    chunks = str(key).split("/")
+    return len(chunks) == 4 and chunks[_AGENT_CHUNK] == TEAM and chunks[3] == "filter"
 
 
 def agent_of(key: Any) -> str:

@@ -44,7 +44,7 @@ import zenoh
 from rta_service.service import protocol as P
 from rta_service.service.config import ZenohSettings, zenoh_config
 from rta_service.service.host import ServiceHost
-from rta_service.service.keyexpr import ANY_AGENT, ServiceKeys, agent_of, is_wildcard, reset_agents
+from rta_service.service.keyexpr import ANY_AGENT, ServiceKeys, agent_of, is_team, is_wildcard, reset_agents
 from rta_service.service.replica import SETTLE_S, ReplicaElection
 
 log = logging.getLogger("rta_service.service")
@@ -126,7 +126,7 @@ class ZenohTransport:
     def _on_filter(self, query):
         try:
             key = query.key_expr
-            if not self._leading or is_wildcard(key):  # a standby, or a discovery sweep: no answer, no state change
+            if not self._leading or is_wildcard(key) or is_team(key):  # a standby, a discovery sweep, or the team key
                 return
             payload = query.payload.to_bytes() if query.payload is not None else b""
             ok, body, enc = self.host.handle_filter(agent_of(key), payload, _encoding_name(query.encoding))
@@ -136,6 +136,21 @@ class ZenohTransport:
                 query.reply_err(body, encoding=self._encodings[enc])
         except Exception:  # noqa: BLE001
             log.exception("filter callback failed")
+
+    def _on_team_filter(self, query):
+        """A team request (several agents, one query): gated like ``_on_filter``, only the leader answers."""
+        try:
+            key = query.key_expr
+            if not self._leading or is_wildcard(key):
+                return
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            ok, body, enc = self.host.handle_team_filter(payload, _encoding_name(query.encoding))
+            if ok:
+                query.reply(key, body, encoding=self._encodings[enc], attachment=self._attachment)
+            else:
+                query.reply_err(body, encoding=self._encodings[enc])
+        except Exception:  # noqa: BLE001
+            log.exception("team filter callback failed")
 
     @staticmethod
     def _answer(query, ok: bool, body: bytes, key: str):
@@ -203,6 +218,7 @@ class ZenohTransport:
             stack.callback(_quietly(pub.undeclare))
         for entity in (
             s.declare_queryable(keys.filter(ANY_AGENT), self._on_filter),
+            s.declare_queryable(keys.team_filter, self._on_team_filter),
             s.declare_queryable(keys.status, self._on_status),
             s.declare_queryable(keys.reset, self._on_reset),
             s.declare_queryable(keys.agent_reset(ANY_AGENT), self._on_reset),
