@@ -66,8 +66,8 @@ def test_every_block_of_the_tutorial_runs(tmp_path):
 def test_the_tutorial_has_the_blocks_it_promises():
     found = blocks(DOC.read_text())
     files = [f for f, _, _ in found if f]
-    assert files == ["cart_safety.py", "unicycle_safety.py", "test_unicycle.py"]
-    assert sum(1 for f, lang, _ in found if not f and lang == "python") == 2
+    assert files == ["cart_safety.py", "unicycle_safety.py", "test_unicycle.py", "docking_fmu.py"]
+    assert sum(1 for f, lang, _ in found if not f and lang == "python") == 3
     # section 1, from the cart to a running sidecar and a client, in under 30 lines of code
     first = DOC.read_text().split("## 2.")[0]
     assert sum(len(body.splitlines()) for _, _, body in blocks(first)) < 30
