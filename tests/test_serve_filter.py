@@ -233,3 +233,30 @@ def test_the_fail_safe_falls_back_to_the_filters_vector_and_is_clipped(factories
     cart = FilterScenario("t:m", F.cart())
     assert cart.fail_safe("agent", np.array([np.nan, 0.0])).tolist() == [0.0]  # the cart's default fail-safe
     assert cart.fail_safe("agent", np.array([0.0, 0.0])).tolist() == [-1.0]  # its brake
+
+
+def test_an_audited_factory_service_replays_bit_identically(factories, tmp_path, capsys):
+    """The audit header names the factory (scenario 'filter:...'), so replay rebuilds the same filters."""
+    from rta_service.service import config as C
+    from rta_service.service import protocol as P
+    from rta_service.service.host import ServiceHost
+    from rta_service.service.replay import ReplayOptions
+    from rta_service.service.replay import main as replay_main
+    from rta_service.service.scenario import load_scenario
+
+    log = tmp_path / "audit.log"
+    cfg = C.from_dict({"filter": {"factory": "rta_h_factories:pair"}, "audit": {"path": str(log)},
+                       "service": {"warmup": False}})
+    host = ServiceHost(load_scenario(cfg.scenario, cfg.scenario_options), cfg)
+    host.start()
+    for i in range(4):
+        for agent in ("left", "right"):
+            ok, _, _ = host.handle_filter(agent, P.encode_filter_request(i, float(i), [9.0, 1.1 - 0.2 * i], [1.0], 0.05),
+                                          P.JSON)
+            assert ok
+    host.stop()
+    assert replay_main(ReplayOptions([str(log)], True)) == 0
+    import json
+
+    report = json.loads(capsys.readouterr().out)
+    assert report["compared"] == 8 and report["identical"] == 8 and report["runs"][0]["filter_kind"] == "factory"
