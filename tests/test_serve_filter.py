@@ -260,3 +260,19 @@ def test_an_audited_factory_service_replays_bit_identically(factories, tmp_path,
 
     report = json.loads(capsys.readouterr().out)
     assert report["compared"] == 8 and report["identical"] == 8 and report["runs"][0]["filter_kind"] == "factory"
+
+
+def test_a_team_filter_serves_one_agent_per_member_with_its_parameters(factories):
+    import jax.numpy as jnp
+
+    import rta_h_factories as F
+    import rta_service as rta
+    from rta_service.service.filter_source import FilterScenario
+
+    team = rta.TeamFilter(F.cart(), [{"w": jnp.float64(10.0)}, {"w": jnp.float64(20.0)}], ["near", "far"])
+    sc = FilterScenario("t:team", team)
+    assert sc.agents == ["near", "far"]
+    x, u = np.array([9.0, 1.1]), np.array([1.0])
+    near, far = sc.make_filter("near").filter(x, u, 0.05), sc.make_filter("far").filter(x, u, 0.05)
+    assert near.intervening and not far.intervening
+    np.testing.assert_allclose(near.u, _expected(10.0, x, u, 0.05).u, rtol=0, atol=1e-12)
