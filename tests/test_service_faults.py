@@ -278,9 +278,6 @@ def test_duplicated_and_reordered_desired_messages_publish_one_command_each(flt)
     assert all(r.status == "ok" for _, r in safe.items if r.seq in (5, 7, 8) and r.fallback is None)
 
 
-@pytest.mark.xfail(strict=True, reason="zenoh_transport.py (engineer A) hands the state and the desired subscriber to two "
-                   "Python threads (zenoh-python's indirect callbacks), so a desired sent right after a state may be "
-                   "filtered against the state before it; the fix is in engineer C's report (one ordered stream worker)")
 def test_a_desired_is_filtered_against_the_state_sent_before_it(flt):
     safe = Collector()
     flt.subscribe_safe("agent3", safe)

@@ -37,6 +37,8 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import queue
+import threading
 from typing import Any, Callable
 
 import zenoh
@@ -55,6 +57,21 @@ _JSON = zenoh.Encoding.APPLICATION_JSON
 def _encoding_name(encoding: Any) -> str | None:
     """A Zenoh encoding as the host takes it: its string, or None when there is none (JSON)."""
     return None if encoding is None else str(encoding)
+
+
+def _ordered(stream: "queue.SimpleQueue", handle: Callable[[Any], None]):
+    """A subscriber callback that only enqueues, run on Zenoh's own receiving thread
+    (``indirect=False``), so samples of every stream subscriber keep their arrival order in one
+    queue: a desired sent right after a state is handled after that state. With zenoh-python's
+    default (indirect) callbacks each subscriber has its own thread and that order is lost."""
+    return zenoh.handlers.Callback(lambda sample: stream.put((handle, sample)), indirect=False)
+
+
+def _run_in_order(stream: "queue.SimpleQueue") -> None:
+    """The one stream worker: handles the queued samples in arrival order until ``None``."""
+    while (item := stream.get()) is not None:
+        handle, sample = item
+        handle(sample)  # the handlers catch everything themselves (no exception leaves a callback)
 
 
 def _quietly(undeclare: Callable[[], Any]) -> Callable[[], None]:
@@ -214,16 +231,22 @@ class ZenohTransport:
         stack.callback(self.host.stop)  # the watchdog stops before the session closes
         self.host.attach(self)
         for a in self.host.agent_names:
-            pub = self._publishers[a] = s.declare_publisher(keys.safe(a), encoding=_JSON)
+            # express: sent at once, not batched with later messages (a control loop waits for it)
+            pub = self._publishers[a] = s.declare_publisher(keys.safe(a), encoding=_JSON, express=True)
             stack.callback(_quietly(pub.undeclare))
+        streams: queue.SimpleQueue = queue.SimpleQueue()
+        worker = threading.Thread(target=_run_in_order, args=(streams,), name="rta-streams", daemon=True)
+        worker.start()
+        stack.callback(worker.join, 5.0)  # after the subscribers are undeclared (the stack unwinds in reverse)
+        stack.callback(streams.put, None)
         for entity in (
             s.declare_queryable(keys.filter(ANY_AGENT), self._on_filter),
             s.declare_queryable(keys.team_filter, self._on_team_filter),
             s.declare_queryable(keys.status, self._on_status),
             s.declare_queryable(keys.reset, self._on_reset),
             s.declare_queryable(keys.agent_reset(ANY_AGENT), self._on_reset),
-            s.declare_subscriber(keys.state(ANY_AGENT), self._on_state),
-            s.declare_subscriber(keys.desired(ANY_AGENT), self._on_desired),
+            s.declare_subscriber(keys.state(ANY_AGENT), _ordered(streams, self._on_state)),
+            s.declare_subscriber(keys.desired(ANY_AGENT), _ordered(streams, self._on_desired)),
         ):
             stack.callback(_quietly(entity.undeclare))
         self.host.start()
