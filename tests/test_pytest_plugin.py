@@ -97,3 +97,15 @@ def test_it_needs_a_scenario_or_a_filter():
         start_sidecar()
     with pytest.raises(ValueError, match="one of scenario=, filter="):
         start_sidecar(scenario="integrator", filter="a.b:c")
+
+
+def test_a_scenario_service_with_more_flags(rta_sidecar):
+    """The fixture in this session too (the entry point registered it): a scenario, a service name, flags."""
+    client = rta_sidecar(scenario="rta_service.service.demo:make_scenario", service="demo",
+                         args=["--filter-kind", "demo", "--agents", "agent1"])
+    st = client.status()
+    assert st["service"] == "demo" and st["agents"] == ["agent1"] and st["filter_kind"] == "demo"
+    x = [0.0] * (st["state_dim"] - 1) + [1.0]  # the wall at p_max = 1
+    r = client.filter("agent1", x, [5.0, 0.0], dt=0.1, t=0.0)
+    assert r.intervening and r.u[0] <= 1.0
+    assert rta_sidecar.sidecar.proc.poll() is None
