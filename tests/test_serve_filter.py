@@ -55,6 +55,9 @@ FACTORIES = textwrap.dedent('''
     def empty():
         return {}
 
+    def returns_none():
+        cart()                        # built, but not returned
+
     def not_a_filter():
         return {"a": "explicit_asif"}
 ''')
@@ -145,6 +148,7 @@ BAD = [
     ("rta_h_factories:wrong_sizes", ["disagree on the state and control sizes", "small: state 2, control 1",
                                      "big: state 3, control 1"]),
     ("rta_h_factories:empty", ["returned an empty mapping"]),
+    ("rta_h_factories:returns_none", ["returned NoneType None", "expected a filter"]),
     ("rta_h_factories:not_a_filter", ["agent 'a' maps to str 'explicit_asif', not a filter"]),
     ("rta_h_factories:nowhere", ["module 'rta_h_factories' has no 'nowhere'"]),
     ("no_such_module_h:make", ["cannot import 'no_such_module_h'"]),
@@ -158,6 +162,7 @@ def test_a_bad_factory_is_refused_at_start_up_naming_it(factories, capsys, spec,
     err = capsys.readouterr().err
     assert rc == 2, err
     assert f"{spec!r}" in err or "no_colon" in err
+    assert "config error at " + ("'--filter'" if spec == "no_colon" else "'filter.factory'") in err
     for w in words:
         assert w in err, err
 
