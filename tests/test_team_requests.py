@@ -1,0 +1,361 @@
+"""Team requests (issue 17; docs/protocol.md "Team requests"): one query, several agents' decisions.
+
+Direct host tests on the 5-deputy inspection scenario (the vmapped team program against each
+agent's own filter, bit for bit; per-agent errors; a non-finite command in one agent; bounds; the
+audit log and replay), and one real ``serve`` process over Zenoh on a free loopback port.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from rta_service.service import audit_format as F
+from rta_service.service import protocol as P
+from rta_service.service import replay as R
+from rta_service.service.config import AuditSettings, ServiceConfig
+from rta_service.service.host import ServiceHost
+from rta_service.service.scenario import load_scenario
+from rta_service.service.team_requests import OP_TEAM, TeamRequests
+
+COMPARED = ("u", "values", "active", "status", "fallback", "intervening")
+DT = 1.0
+
+
+def bits(v):
+    """A reply field with every float as its 8 bytes (bit-for-bit comparison)."""
+    if isinstance(v, float):
+        return struct.pack(">d", v)
+    if isinstance(v, dict):
+        return {k: bits(e) for k, e in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [bits(e) for e in v]
+    return v
+
+
+def same_decision(a: dict, b: dict) -> bool:
+    return all(bits(a[f]) == bits(b[f]) for f in COMPARED)
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario("inspection")
+
+
+def make_host(scenario, **cfg) -> ServiceHost:
+    return ServiceHost(scenario, ServiceConfig(scenario="inspection", warmup=False, **cfg))
+
+
+def warm_team(host) -> None:
+    """Build the host's team requests and compile the team program now (the service does it on a thread)."""
+    host.handle_team_filter(b"{}", None)
+    host.team_requests.warmup(host.scenario.initial_state(), DT)
+
+
+@pytest.fixture(scope="module")
+def hosts(scenario):
+    """(team host, single-request host): the same filters (one compiled program), separate state."""
+    team, single = make_host(scenario), make_host(scenario)
+    warm_team(team)
+    return team, single
+
+
+@pytest.fixture
+def fresh(hosts):
+    for h in hosts:
+        h.reset()
+        for rt in h.agents.values():
+            rt.clear_counters()
+        h.service_errors.clear()
+    return hosts
+
+
+def team_body(seq, t, x, u_des: dict, dt=DT, enc=P.JSON, raw=False, **extra) -> bytes:
+    """A team request; ``raw``: ``u_des`` holds the agents' entries as they are sent."""
+    agents = dict(u_des) if raw else {a: {"u_des": np.asarray(u).tolist()} for a, u in u_des.items()}
+    msg = {"v": 1, "seq": seq, "t": t, "dt": dt, "x": np.asarray(x).tolist(), "agents": agents}
+    msg.update(extra)
+    return P.dumps(msg, enc)
+
+
+def team(host, body, enc=P.JSON) -> dict:
+    ok, out, got_enc = host.handle_team_filter(body, enc)
+    assert ok, out
+    assert got_enc == enc
+    return P.loads(out, enc)
+
+
+def single(host, agent, seq, t, x, u, enc=P.JSON) -> dict:
+    ok, out, _ = host.handle_filter(agent, P.dumps(P.filter_request(seq, t, x, u, DT), enc), enc)
+    return P.loads(out, enc)
+
+
+def states(scenario, steps, seed=0):
+    """(x, {agent: u_des}) per step: perturbed states, commands from gentle to far beyond the bounds."""
+    rng = np.random.default_rng(seed)
+    x0 = scenario.initial_state()
+    for k in range(steps):
+        x = x0.copy()
+        x[:-1] += rng.normal(0.0, 30.0 * k, x0.size - 1)
+        yield x, {a: rng.uniform(-3.0, 3.0, 3) * (k + 1) for a in scenario.agents}
+
+
+# ---------------------------------------------------------------- the decisions
+@pytest.mark.parametrize("enc", [P.JSON, P.MSGPACK])
+def test_team_decisions_equal_single_requests_bit_for_bit(fresh, scenario, enc):
+    th, sh = fresh
+    interventions = 0
+    for k, (x, u) in enumerate(states(scenario, 6)):
+        got = team(th, team_body(k, float(k), x, u, enc=enc), enc)
+        assert got["seq"] == k and got["vmapped"] == 5  # every agent by the one team program
+        assert list(got["agents"]) == list(u)
+        for a, ua in u.items():
+            want = single(sh, a, k, float(k), x, ua, enc)
+            entry = got["agents"][a]
+            assert same_decision(entry, want), (a, k, entry, want)
+            assert entry["seq"] == k and P.parse_reply(entry) is entry
+            interventions += entry["intervening"]
+    assert interventions > 10  # the commands were moved, not passed through
+    # the filter state each agent's own filter holds afterwards is the one its single requests left
+    for a in scenario.agents:
+        assert np.array_equal(th.agents[a].rta._flat, sh.agents[a].rta._flat)
+    for a in scenario.agents:  # the same counters as for single requests
+        ct, cs = th.agents[a].counters(), sh.agents[a].counters()
+        assert (ct["requests"], ct["interventions"], ct["fallbacks"], ct["errors"]) == \
+               (cs["requests"], cs["interventions"], cs["fallbacks"], cs["errors"])
+        assert ct["latency_us"]["n"] == 6
+
+
+def test_part_of_the_team_and_mixed_with_single_requests(fresh, scenario):
+    th, sh = fresh
+    (x, u), (x2, u2) = list(states(scenario, 3))[1:]
+    part = {a: u[a] for a in ("deputy4", "deputy2")}
+    got = team(th, team_body(3, 1.0, x, part))
+    assert got["vmapped"] == 2 and list(got["agents"]) == ["deputy4", "deputy2"]
+    for a in part:
+        assert same_decision(got["agents"][a], single(sh, a, 3, 1.0, x, u[a]))
+    # deputy1 was not asked for: its filter state and bookkeeping are untouched
+    assert th.agents["deputy1"].last_seq is None and th.agents["deputy1"].requests == 0
+    # a single request after a team request continues the agent's own seq/t rules
+    assert same_decision(single(th, "deputy2", 4, 2.0, x2, u2["deputy2"]), single(sh, "deputy2", 4, 2.0, x2, u2["deputy2"]))
+    assert single(th, "deputy4", 3, 2.0, x2, u2["deputy4"])["error"] == P.E_SEQ
+
+
+def test_exact_retry_answers_the_cached_replies(fresh, scenario):
+    th, _ = fresh
+    x, u = next(iter(states(scenario, 1)))
+    body = team_body(7, 0.0, x, u)
+    first, again = team(th, body), team(th, body)
+    for a in u:
+        assert same_decision(first["agents"][a], again["agents"][a])
+        assert th.agents[a].requests == 1
+    other = team(th, team_body(7, 0.0, x, {a: v * 0.5 for a, v in u.items()}))  # same seq, other bytes
+    assert {e["error"] for e in other["agents"].values()} == {P.E_SEQ}
+
+
+# ---------------------------------------------------------------- errors: per agent, or the whole request
+def test_per_agent_errors_leave_the_others_decided(fresh, scenario):
+    th, sh = fresh
+    x, u = next(iter(states(scenario, 1)))
+    assert "error" not in single(th, "deputy3", 5, 0.0, x, u["deputy3"])  # deputy3's floor: seq 5
+    entries = {"deputy1": {"u_des": u["deputy1"].tolist()},
+               "nobody": {"u_des": [0.0, 0.0, 0.0]},
+               "deputy2": {"u_des": [0.0, 0.0]},
+               "deputy3": {"u_des": u["deputy3"].tolist()},  # seq 2 after its 5
+               "deputy4": {"u_des": ["a", 0.0, 0.0]},
+               "deputy5": [1.0, 2.0, 3.0]}
+    got = team(th, team_body(2, 0.0, x, entries, raw=True))
+    e = got["agents"]
+    assert (e["nobody"]["error"], e["deputy2"]["error"], e["deputy3"]["error"], e["deputy4"]["error"],
+            e["deputy5"]["error"]) == (P.E_UNKNOWN_AGENT, P.E_LENGTH, P.E_SEQ, P.E_TYPE, P.E_TYPE)
+    assert "deputy2" in e["deputy2"]["message"] and "u_des" in e["deputy2"]["message"]
+    assert same_decision(e["deputy1"], single(sh, "deputy1", 2, 0.0, x, u["deputy1"]))
+    assert th.service_errors[P.E_UNKNOWN_AGENT] == 1
+    assert th.agents["deputy2"].error_codes[P.E_LENGTH] == 1 and th.agents["deputy2"].requests == 0
+    assert th.agents["deputy3"].last_seq == 5  # a refused entry changes no bookkeeping
+    own = team(th, team_body(2, 0.0, x, {"deputy3": {"u_des": u["deputy3"].tolist(), "seq": 6}}, raw=True))
+    assert same_decision(own["agents"]["deputy3"], single(sh, "deputy3", 6, 0.0, x, u["deputy3"]))
+
+
+def _spoil(msg: dict, what: str) -> None:
+    if what == "no agents":
+        del msg["agents"]
+    elif what == "agents list":
+        msg["agents"] = [[0.0, 0.0, 0.0]]
+    elif what == "agents empty":
+        msg["agents"] = {}
+    elif what == "x nan":
+        msg["x"][4] = float("nan")
+    elif what == "x short":
+        msg["x"] = msg["x"][:-1]
+    elif what == "dt zero":
+        msg["dt"] = 0.0
+    elif what == "seq negative":
+        msg["seq"] = -1
+    else:
+        raise AssertionError(what)
+
+
+@pytest.mark.parametrize("body, code", [
+    (b"", P.E_DECODE),
+    (b"[1]", P.E_NOT_OBJECT),
+    (b'{"v": 2}', P.E_VERSION),
+    ("no agents", P.E_MISSING),
+    ("agents list", P.E_TYPE),
+    ("agents empty", P.E_LENGTH),
+    ("x nan", P.E_NONFINITE),
+    ("x short", P.E_LENGTH),
+    ("dt zero", P.E_DT),
+    ("seq negative", P.E_RANGE),
+])
+def test_a_bad_shared_part_refuses_the_whole_request(fresh, scenario, body, code):
+    th, _ = fresh
+    x = scenario.initial_state()
+    ok_agents = {a: np.zeros(3) for a in scenario.agents}
+    if isinstance(body, str):
+        msg = P.loads(team_body(0, 0.0, x, ok_agents))
+        _spoil(msg, body)
+        body = P.dumps(msg)
+    ok, out, _ = th.handle_team_filter(body, None)
+    assert not ok and P.loads(out)["error"] == code
+    assert th.service_errors[code] == 1
+    assert all(rt.requests == 0 and rt.last_seq is None for rt in th.agents.values())
+    ok, out, _ = th.handle_team_filter(team_body(0, 0.0, x, ok_agents), "text/json")
+    assert not ok and P.loads(out)["error"] == P.E_ENCODING
+
+
+def test_nonfinite_command_gives_only_that_agent_its_fail_safe(fresh, scenario):
+    th, sh = fresh
+    x, u = next(iter(states(scenario, 1)))
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        th.reset()
+        sh.reset()
+        uu = dict(u, deputy2=np.array([0.1, bad, 0.0]))
+        got = team(th, team_body(0, 0.0, x, uu, enc=P.MSGPACK), P.MSGPACK)
+        fs = got["agents"]["deputy2"]
+        assert (fs["status"], fs["fallback"], fs["intervening"], fs["active"]) == ("fail_safe", "nonfinite", True, [])
+        assert np.array_equal(fs["u"], th.fail_safe_u("deputy2", x)) and all(-1.0 <= v <= 1.0 for v in fs["u"])
+        assert got["vmapped"] == 4
+        for a in ("deputy1", "deputy3", "deputy4", "deputy5"):
+            assert same_decision(got["agents"][a], single(sh, a, 0, 0.0, x, u[a]))
+        assert th.agents["deputy2"].last_seq is None  # not a decision: the seq may come again
+    assert th.agents["deputy2"].error_codes[P.E_NONFINITE] == 3 and th.agents["deputy2"].fallbacks == 3
+    # strict JSON: the reply is RFC 8259 JSON (no NaN literal anywhere)
+    body = team_body(1, 0.0, x, dict(u, deputy2=np.array([np.nan, 0.0, 0.0])), strict_json=True)
+    ok, out, _ = th.handle_team_filter(body, None)
+    assert ok and b"NaN" not in out and P.loads(out)["nonfinite"] == []
+
+
+def test_every_command_within_the_bounds(fresh, scenario):
+    th, _ = fresh
+    x = scenario.initial_state()
+    got = team(th, team_body(0, 0.0, x, {a: np.array([1e6, -1e6, 3.0]) for a in scenario.agents}))
+    for a, e in got["agents"].items():
+        lo, hi = th.agents[a].rta.system.control_lower, th.agents[a].rta.system.control_upper
+        assert np.all(np.asarray(e["u"]) >= lo) and np.all(np.asarray(e["u"]) <= hi) and e["intervening"]
+
+
+def test_a_command_outside_the_bounds_becomes_the_fail_safe():
+    """A filter whose answer leaves its bounds (fault injected into one agent's own filter, decided alone)."""
+    host = make_host(load_scenario("inspection", {"deputies": 2}))
+    rt = host.agents["deputy1"]
+    real = rt.rta.filter
+
+    def too_far(x, u, dt):  # the filter's own result, its command moved to 5 N (bounds: 1 N)
+        return dataclasses.replace(real(x, u, dt), u=np.full(3, 5.0))
+
+    rt.rta.filter = too_far
+    host.team_requests = TeamRequests(host)
+    host.team_requests._groups.clear()  # each agent alone: the injected filter is the one called
+    x = host.scenario.initial_state()
+    got = team(host, team_body(0, 0.0, x, {"deputy1": np.zeros(3), "deputy2": np.zeros(3)}))
+    e = got["agents"]["deputy1"]
+    assert (e["status"], e["fallback"]) == ("fail_safe", P.FALLBACK_INTERNAL)
+    assert all(-1.0 <= v <= 1.0 for v in e["u"]) and rt.error_codes[P.E_INTERNAL] == 1
+    assert got["agents"]["deputy2"]["status"] != "fail_safe"
+
+
+# ---------------------------------------------------------------- the audit log and replay
+def test_team_decisions_are_audited_per_agent_and_replay_recomputes_them(scenario, tmp_path):
+    path = str(tmp_path / "audit.log")
+    host = make_host(scenario, audit=AuditSettings(path=path, flush_records=1))
+    host.start()
+    try:
+        warm_team(host)
+        for k, (x, u) in enumerate(states(scenario, 4, seed=3)):
+            if k == 2:
+                u = dict(u, deputy5=np.array([np.nan, 0.0, 0.0]), nobody=np.zeros(3))
+            got = team(host, team_body(2 * k, float(k), x, u))
+            assert got["vmapped"] == (4 if k == 2 else 5)
+            assert "error" not in single(host, "deputy1", 2 * k + 1, float(k), x, u["deputy1"])  # interleaved
+    finally:
+        host.stop()
+    status, report = R.replay([path])
+    assert status == R.EXIT_IDENTICAL, R.format_report(status, report)
+    recs = F.read_log(path).records
+    team_decides = [r for r in recs if r["op"] == OP_TEAM and r["kind"] == F.DECIDE]
+    assert len(team_decides) == 19 and report["differences"] == []
+    assert [r["kind"] for r in recs if r["op"] == OP_TEAM and r["agent"] == "deputy5"].count(F.FAIL_SAFE) == 1
+    assert report["compared"] >= 19 + 4 + 1
+
+
+# ---------------------------------------------------------------- over Zenoh: one real serve process
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    from rta_service.service.client import RTAClient
+    from service_procs import READY_TIMEOUT, ep, free_port, serve
+
+    port = free_port()
+    proc = serve(tmp_path_factory.mktemp("team-svc"), port)  # the demo scenario, the library's ExplicitASIF
+    client = RTAClient(connect=[ep(port)], timeout=5.0)
+    try:
+        client.wait_ready(READY_TIMEOUT)
+        yield proc, client
+    finally:
+        client.close()
+        rc = proc.stop()
+        assert rc == 0, proc.stderr()
+
+
+def test_team_request_over_zenoh(served):
+    from rta_service.service.client import RTAClient
+    from rta_service.service.demo import make_scenario
+
+    proc, c = served
+    sc = make_scenario()
+    x = sc.initial_state()
+    agents = list(sc.agents)
+    u = {a: np.array([0.9, -0.4]) * (i + 1) for i, a in enumerate(agents)}
+    # the first team request starts the team program's compilation; until it is ready the agents are
+    # decided one by one (same bits); wait for the team program, within a bound
+    end, seq, reply = time.monotonic() + 120.0, 0, None
+    while time.monotonic() < end:
+        c.reset()
+        reply = c.filter_team(u, x, 0.05, t=0.0, seq=0)
+        if reply.vmapped == len(agents):
+            break
+        time.sleep(0.5)
+    assert reply is not None and reply.vmapped == len(agents), proc.stderr()
+    assert reply.errors == {} and set(reply.replies) == set(agents) and reply.replica is not None
+    c.reset()
+    for a in agents:  # the same inputs as single requests: the same bits
+        one = c.filter(a, x, u[a], 0.05, t=0.0, seq=0)
+        assert same_decision(reply.replies[a].raw, one.raw)
+        assert np.all(np.abs(reply.replies[a].u) <= 1.0)
+    # per-agent errors in one OK reply; msgpack; the per-agent filter queryable did not answer the team key
+    with RTAClient(session=c.session, timeout=5.0, encoding="msgpack") as m:
+        r = m.filter_team({agents[0]: u[agents[0]], "nobody": [0.0, 0.0], agents[1]: [np.nan, 0.0]}, x, 0.05, t=1.0, seq=5)
+    assert r.errors["nobody"].code == P.E_UNKNOWN_AGENT
+    assert r.replies[agents[1]].fallback == "nonfinite" and r.replies[agents[0]].status == "ok"
+    st = c.status()
+    assert st["service_errors"] == {P.E_UNKNOWN_AGENT: 1}  # not one per team request for an agent 'team'
+    bad = P.dumps({"v": 1, "seq": 9, "t": 2.0, "dt": 0.05, "x": [0.0], "agents": {agents[0]: {"u_des": [0.0, 0.0]}}})
+    from rta_service.service.client import RTARequestError
+
+    with pytest.raises(RTARequestError) as exc:
+        c.filter_team_raw(bad, [agents[0]])
+    assert exc.value.code == P.E_LENGTH
