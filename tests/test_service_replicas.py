@@ -456,3 +456,44 @@ def test_peers_exactly_one_decides_and_a_killed_leader_fails_over(tmp_path):
             _failover(fleet, c, _kill, KILL_GAP_S)
     finally:
         fleet.stop_all()
+
+
+def test_a_replica_that_starts_leading_decides_from_no_part_of_an_earlier_term():
+    """_promote forgets the state parts (host.forget_state): fresh parts of an earlier term of the
+    same replica would otherwise be decided from, as if the stream had never stopped."""
+    from rta_service.service.config import ServiceConfig
+    from rta_service.service.host import NullOutlet, ServiceHost
+    from rta_service.service.zenoh_transport import ZenohTransport
+
+    sc = make_scenario()
+    host = ServiceHost(sc, ServiceConfig(scenario="demo", filter_kind="demo", warmup=False, deadline=60.0))
+    host.attach(NullOutlet())
+    x = sc.initial_state()
+    for a in sc.agents:
+        msg = {"v": 1, "t": 0.0, "x": x[sc.agent_slices[a]].tolist()}
+        if a == sc.agents[0]:
+            msg["shared"] = x[sc.shared_slice].tolist()
+        assert host.handle_state(a, P.dumps(msg), None) is None
+
+    def desired(seq):
+        return host.handle_desired(sc.agents[0], P.dumps({"v": 1, "seq": seq, "t": 0.0, "u_des": [1.0, 0.5],
+                                                           "dt": sc.dt}), None)
+
+    assert desired(1)["status"] == "ok"  # every part fresh (deadline 60 s)
+    transport = ZenohTransport.__new__(ZenohTransport)  # only _promote's host calls, no session
+    transport.host, transport.keys = host, ServiceKeys("rta")
+
+    class _Session:
+        def zid(self):
+            return "z"
+
+        def liveliness(self):
+            return self
+
+        def declare_token(self, key):
+            return object()
+
+    transport.session = _Session()
+    transport._promote(2)
+    r = desired(1)
+    assert r["status"] == P.STATUS_FAIL_SAFE and r["fallback"] == P.FALLBACK_NO_STATE, r

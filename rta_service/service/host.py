@@ -403,6 +403,11 @@ class ServiceHost:
         self.assembler.forget_times(None if not agents else names)
         return list(names)
 
+    def forget_state(self) -> None:
+        """Drop every assembled state part: the next streamed decision needs each part sent again
+        (until then: ``no_state``). For a replica that starts leading (docs/operations.md)."""
+        self.assembler.forget_parts()
+
     def check_reset_payload(self, payload: bytes | None, encoding: Any = None) -> None:
         """A reset acts only on ``{"v": 1}``; raises the payload's error code otherwise (an empty
         payload: ``decode_error``)."""

@@ -110,6 +110,18 @@ class StateAssembler:
                 for a in agents:
                     self._t.pop(a, None)
 
+    def forget_parts(self) -> None:
+        """Forget every part (values, arrival times, time stamps), as if none had arrived: a
+        replica that starts leading must not decide from parts it received in an earlier term."""
+        with self._lock:
+            self._x[:] = 0.0
+            self._have[:] = False
+            if self.shared_dim == 0:
+                self._have[self.shared] = True
+            self._arrival.clear()
+            self._part_arrival.clear()
+            self._t.clear()
+
     def is_fresh(self, agent: str, deadline: float, now: float | None = None) -> bool:
         return self.age(agent, now) <= deadline
 

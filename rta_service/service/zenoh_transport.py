@@ -126,6 +126,7 @@ class ZenohTransport:
         no latch, backup-controller state, seq/t floor or watchdog carried over), then the gate,
         then the token clients wait for."""
         self.host.reset()
+        self.host.forget_state()  # no state part of an earlier term is decided from
         self._attachment = json.dumps({"zid": self.instance_id(), "term": int(term)}).encode()
         self._leading = True
         self._alive_token = self.session.liveliness().declare_token(self.keys.alive)
