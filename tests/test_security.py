@@ -229,6 +229,10 @@ def test_only_the_service_publishes_safe_commands(acl_stack, bridge, operator):
             operator.session.put("rta/rta/agent1/safe", forged)
 
         assert not until(lambda: forged in heard, forge, timeout=1.5, period=0.05)
+        # while the service's own safe commands reach the same listener
+        assert until(lambda: heard, lambda: (bridge.publish_state("agent1", time.time(), X),
+                                            bridge.publish_desired("agent1", [0.1, 0.0], 0.1, t=time.time())))
+        assert forged not in heard and json.loads(heard[0])["status"] in ("ok", "fail_safe")
     finally:
         sub.undeclare()
         listener.close()
