@@ -281,3 +281,21 @@ def test_a_team_filter_serves_one_agent_per_member_with_its_parameters(factories
     near, far = sc.make_filter("near").filter(x, u, 0.05), sc.make_filter("far").filter(x, u, 0.05)
     assert near.intervening and not far.intervening
     np.testing.assert_allclose(near.u, _expected(10.0, x, u, 0.05).u, rtol=0, atol=1e-12)
+
+
+def test_the_command_line_overrides_the_files_scenario_or_factory(tmp_path):
+    from rta_service.service.cli import build_config
+
+    parser = cli.build_parser()
+    factory_toml = tmp_path / "factory.toml"
+    factory_toml.write_text('[filter]\nfactory = "a.b:make"\noptions = { k = 1 }\n')
+    cfg = build_config(parser.parse_args(["serve", "--config", str(factory_toml), "--scenario", "integrator"]))
+    assert (cfg.scenario, cfg.filter_kind, cfg.scenario_options) == ("integrator", "explicit_asif", {})
+    cfg = build_config(parser.parse_args(["serve", "--config", str(factory_toml), "--filter", "c.d:other"]))
+    assert (cfg.scenario, cfg.filter_kind, cfg.scenario_options) == ("filter:c.d:other", "factory", {"k": 1})
+    scenario_toml = tmp_path / "scenario.toml"
+    scenario_toml.write_text('[scenario]\nname = "inspection"\noptions = { n_deputies = 3 }\n[filter]\nkind = "implicit_asif"\n')
+    cfg = build_config(parser.parse_args(["serve", "--config", str(scenario_toml), "--filter", "c.d:make"]))
+    assert (cfg.scenario, cfg.filter_kind, cfg.scenario_options) == ("filter:c.d:make", "factory", {})
+    with pytest.raises(Exception, match="give no --filter-kind"):
+        build_config(parser.parse_args(["serve", "--config", str(factory_toml), "--filter-kind", "implicit_asif"]))
