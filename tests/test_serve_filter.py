@@ -299,3 +299,31 @@ def test_the_command_line_overrides_the_files_scenario_or_factory(tmp_path):
     assert (cfg.scenario, cfg.filter_kind, cfg.scenario_options) == ("filter:c.d:make", "factory", {})
     with pytest.raises(Exception, match="give no --filter-kind"):
         build_config(parser.parse_args(["serve", "--config", str(factory_toml), "--filter-kind", "implicit_asif"]))
+
+
+def test_a_factorys_agents_are_one_construction_for_team_requests(factories):
+    """The mapping's copies share one compiled filter, so a team request decides them with one vmapped
+    program (team_requests.py groups agents by construction); the answers are each agent's own."""
+    import time
+
+    from rta_service.service import protocol as P
+    from rta_service.service.config import ServiceConfig
+    from rta_service.service.host import ServiceHost
+
+    sc = load_filter_factory("rta_h_factories:pair")
+    host = ServiceHost(sc, ServiceConfig(scenario=sc.name, filter_kind="factory", warmup=False))
+    end, seq, reply = time.monotonic() + 60, 0, None
+    while time.monotonic() < end:  # the team program compiles on a thread at its first use
+        body = P.dumps({"v": 1, "seq": seq, "t": float(seq), "dt": 0.05, "x": [9.0, 1.1],
+                        "agents": {"left": {"u_des": [1.0]}, "right": {"u_des": [1.0]}}})
+        ok, out, _ = host.handle_team_filter(body, P.JSON)
+        assert ok, out
+        reply = P.loads(out)
+        if reply["vmapped"] == 2:
+            break
+        seq += 1
+        time.sleep(0.1)
+    assert reply["vmapped"] == 2
+    left, right = reply["agents"]["left"], reply["agents"]["right"]
+    np.testing.assert_allclose(left["u"], _expected(10.0, [9.0, 1.1], [1.0], 0.05).u, rtol=0, atol=1e-12)
+    assert left["intervening"] and not right["intervening"] and right["u"] == [1.0]
