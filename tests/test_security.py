@@ -410,3 +410,41 @@ def test_no_request_is_ever_evaluated_or_imported(mtls_service):
     finally:
         c.reset()
         c.session.close()
+
+
+@pytest.mark.parametrize("content,expect", [(None, "no such Zenoh config file"),
+                                            ("{ transport: { link: { tls: { bogus: 1 } } } }", "not a valid Zenoh config"),
+                                            ("{ not json5", "not a valid Zenoh config")])
+def test_a_missing_or_invalid_zenoh_config_file_is_a_usage_error_naming_it(tmp_path, content, expect):
+    path = tmp_path / "zenoh.json5"
+    if content is not None:
+        path.write_text(content)
+    done = subprocess.run(rta("serve", "--scenario", "rta_service.service.demo:make_scenario", "--filter-kind", "demo",
+                              "--listen", ep(free_port()), "--zenoh-config", str(path)),
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert "--zenoh-config" in done.stderr and str(path) in done.stderr and expect in done.stderr
+    assert "READY" not in done.stdout
+
+
+def test_config_file_key_is_checked_where_it_is_set(tmp_path):
+    from rta_service.cli import build_parser
+    from rta_service.service.cli import build_config
+    from rta_service.service.config import ConfigError, from_dict
+
+    with pytest.raises(ConfigError, match="zenoh.config_file"):
+        from_dict({"zenoh": {"config_file": ""}})
+    toml = tmp_path / "svc.toml"
+    toml.write_text(f'[scenario]\nname = "integrator"\n[zenoh]\nconfig_file = "{tmp_path / "absent.json5"}"\n')
+    args = build_parser().parse_args(["serve", "--config", str(toml)])
+    with pytest.raises(ConfigError, match=r"'zenoh.config_file': no such Zenoh config file"):
+        build_config(args)
+    good = tmp_path / "z.json5"
+    good.write_text('{ id: "b1", transport: { link: { tx: { batch_size: 8192 } } } }')
+    toml.write_text(f'[scenario]\nname = "integrator"\n[zenoh]\nconfig_file = "{good}"\n')
+    cfg = build_config(build_parser().parse_args(["serve", "--config", str(toml), "--lease-ms", "500"]))
+    z = zenoh_config(cfg.zenoh)
+    assert json.loads(z.get_json("id")) == "b1"  # from the file
+    assert json.loads(z.get_json("transport/link/tx/batch_size")) == 8192
+    assert json.loads(z.get_json("transport/link/tx/lease")) == 500  # the service's own keys set over it
+    assert json.loads(z.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
