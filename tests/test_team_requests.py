@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import struct
-import time
 
 import numpy as np
 import pytest
@@ -259,9 +258,9 @@ def test_every_command_within_the_bounds(fresh, scenario):
         assert np.all(np.asarray(e["u"]) >= lo) and np.all(np.asarray(e["u"]) <= hi) and e["intervening"]
 
 
-def test_a_command_outside_the_bounds_becomes_the_fail_safe():
+def test_a_command_outside_the_bounds_becomes_the_fail_safe(scenario):
     """A filter whose answer leaves its bounds (fault injected into one agent's own filter, decided alone)."""
-    host = make_host(load_scenario("inspection", {"deputies": 2}))
+    host = make_host(scenario)  # its own filter objects (the compiled program is the module's)
     rt = host.agents["deputy1"]
     real = rt.rta.filter
 
@@ -330,16 +329,9 @@ def test_team_request_over_zenoh(served):
     x = sc.initial_state()
     agents = list(sc.agents)
     u = {a: np.array([0.9, -0.4]) * (i + 1) for i, a in enumerate(agents)}
-    # the first team request starts the team program's compilation; until it is ready the agents are
-    # decided one by one (same bits); wait for the team program, within a bound
-    end, seq, reply = time.monotonic() + 120.0, 0, None
-    while time.monotonic() < end:
-        c.reset()
-        reply = c.filter_team(u, x, 0.05, t=0.0, seq=0)
-        if reply.vmapped == len(agents):
-            break
-        time.sleep(0.5)
-    assert reply is not None and reply.vmapped == len(agents), proc.stderr()
+    reply = c.filter_team(u, x, 0.05, t=0.0, seq=0)
+    # the demo builds each agent's filter on its own (no shared compiled program): decided one by one
+    assert reply.vmapped == 0 and reply.seq == 0
     assert reply.errors == {} and set(reply.replies) == set(agents) and reply.replica is not None
     c.reset()
     for a in agents:  # the same inputs as single requests: the same bits
