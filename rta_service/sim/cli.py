@@ -13,7 +13,7 @@ from rta_service import flags, registry
 from rta_service.flags import DEFAULT_FILTER_KIND
 
 # the scenario options these commands can set; which ones a scenario takes is in its registry entry
-SCENARIO_FLAGS = ("deputies", "hocbf", "dim", "margin", "a_max", "thrust_limit", "u_max")
+SCENARIO_FLAGS = ("deputies", "hocbf", "dim", "margin", "a_max", "thrust_limit", "u_max", "n_vehicles")
 
 
 @dataclass
@@ -71,13 +71,15 @@ def add_scenario_option_flags(p) -> None:
     p.add_argument("--hocbf", action="store_true", default=None, help="inspection: HOCBF chief-collision constraint")
     p.add_argument("--dim", type=int, default=None, choices=(1, 2, 3), help="integrator: dimension (default 2)")
     p.add_argument("--margin", type=float, default=None,
-                   help="inspection: extra constant tightening of the explicit h (default 0: the reference h; sampled-data safety comes from the rows, see docs/zoo.md)")
+                   help="inspection, multirotor: extra constant tightening of the explicit h (default 0: the reference h; sampled-data safety comes from the rows, see docs/zoo.md)")
     p.add_argument("--a-max", dest="a_max", type=float, default=None,
                    help="inspection: the braking acceleration the constraints assume (default 0.0760611, derived from the thrust limit)")
     p.add_argument("--thrust-limit", dest="thrust_limit", type=float, default=None,
                    help="inspection: the actuator bound in N (default 1; the constraints keep their a_max)")
     p.add_argument("--u-max", dest="u_max", type=float, default=None,
                    help="integrator: the actuator bound (default 1; the explicit h keeps its braking 0.5)")
+    p.add_argument("--n-vehicles", dest="n_vehicles", type=int, default=None,
+                   help="multirotor: number of vehicles (default 1)")
 
 
 def _common(p):
