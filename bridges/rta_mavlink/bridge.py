@@ -214,8 +214,9 @@ class Bridge:
         self.counters.setpoints += 1
         self._engaged = True
         self._last_source = (msg.get_srcSystem(), msg.get_srcComponent())
-        if msg.target_system:
-            self._last_target = (msg.target_system, msg.target_component or 1)
+        target = getattr(msg, "target_system", 0)  # MANUAL_CONTROL, refused below, has none
+        if target:
+            self._last_target = (target, getattr(msg, "target_component", 0) or 1)
         x = self.state.fresh_state()
         try:
             sp = S.parse(msg, x[:3] if x is not None else np.zeros(3), self.state.fresh_yaw(), self.state.home,

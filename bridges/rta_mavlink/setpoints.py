@@ -12,7 +12,9 @@ Which setpoints are filtered (``SET_POSITION_TARGET_LOCAL_NED`` and
 * **acceleration**: position and velocity ignored, acceleration used;
 * **position**: position used, velocity and acceleration ignored.
 
-Anything else (some axes of a vector used and others not, force setpoints,
+Other motion commands (``SET_ATTITUDE_TARGET``, ``SET_ACTUATOR_CONTROL_TARGET``,
+``MANUAL_CONTROL``, ``RC_CHANNELS_OVERRIDE``, …: :data:`UNFILTERED_CONTROL_TYPES`) are
+refused (``unfiltered_control``). Anything else (some axes of a vector used and others not, force setpoints,
 position with velocity feed-forward, nothing translational at all), a frame
 not listed below, a non-finite field anywhere in the message, or a value out of
 :class:`Limits` is **refused**: :class:`SetpointRefused` names why, and the bridge
@@ -54,7 +56,11 @@ YAW_RATE_IGNORE = 2048
 
 LOCAL_TYPE = "SET_POSITION_TARGET_LOCAL_NED"
 GLOBAL_TYPE = "SET_POSITION_TARGET_GLOBAL_INT"
-FILTERED_TYPES = (LOCAL_TYPE, GLOBAL_TYPE)
+# Offboard messages that command the vehicle's motion some other way: the service cannot check them, so
+# they are refused (never forwarded; the bridge holds), not passed through unchecked.
+UNFILTERED_CONTROL_TYPES = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET", "MANUAL_CONTROL",
+                            "RC_CHANNELS_OVERRIDE", "MANUAL_SETPOINT")
+FILTERED_TYPES = (LOCAL_TYPE, GLOBAL_TYPE, *UNFILTERED_CONTROL_TYPES)  # every type the bridge decides on
 
 FRAME_LOCAL_NED = 1
 FRAME_LOCAL_OFFSET_NED = 7
@@ -172,6 +178,9 @@ def parse(msg, position: np.ndarray, yaw: float | None, home: Home | None, limit
     """The setpoint ``msg`` asks for, in local NED, given the vehicle's ``position`` and ``yaw`` (None:
     unknown; a heading frame is then refused) and ``home`` (None: unknown; a global setpoint is then refused)."""
     kind_label = msg.get_type()
+    if kind_label in UNFILTERED_CONTROL_TYPES:
+        raise SetpointRefused("unfiltered_control", f"{kind_label} commands the vehicle without the RTA's check: "
+                                                    f"send {LOCAL_TYPE} or {GLOBAL_TYPE} setpoints instead")
     _finite_fields(msg)
     kind = kind_of(int(msg.type_mask))
     frame = int(msg.coordinate_frame)

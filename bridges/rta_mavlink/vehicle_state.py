@@ -9,6 +9,11 @@ A value older than its timeout is *stale*: :meth:`VehicleState.fresh_state` and
 :meth:`~VehicleState.fresh_yaw` return None then, and the bridge holds. Times
 are this process's monotonic clock (the vehicle's boot time is not trusted to
 be monotonic across reboots).
+
+One vehicle only: the first autopilot ``HEARTBEAT`` or state message pins the
+vehicle's **system id**; state, attitude, heartbeat and home from any other
+system on the same link (a second vehicle, a relayed or spoofed stream) are
+ignored (counted in ``foreign``), never mixed into this vehicle's state.
 """
 
 from __future__ import annotations
@@ -39,6 +44,14 @@ class Heartbeat:
         return bool(self.base_mode & ARMED_FLAG)
 
 
+_VEHICLE_TYPES = ("LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT", "HOME_POSITION")
+
+
+def _is_autopilot(msg) -> bool:
+    """A HEARTBEAT of an autopilot (not of a ground station or an onboard controller)."""
+    return msg.type != mavlink.MAV_TYPE_GCS and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+
+
 class VehicleState:
     """Latest state, yaw, heartbeat and home of one vehicle; updated by the autopilot-side reader thread."""
 
@@ -53,11 +66,21 @@ class VehicleState:
         self.heartbeat: Heartbeat | None = None
         self.home: Home | None = None
         self.updates = 0
+        self.system: int | None = None  # the vehicle's system id, pinned by the first message about it
+        self.foreign = 0  # messages about another system, ignored
 
     def observe(self, msg) -> bool:
         """Take what ``msg`` says about the vehicle; True when it was a new ``LOCAL_POSITION_NED``."""
         kind = msg.get_type()
         now = time.monotonic()
+        if kind not in _VEHICLE_TYPES or (kind == "HEARTBEAT" and not _is_autopilot(msg)):
+            return False
+        src = msg.get_srcSystem()
+        if self.system is None:
+            self.system = src
+        elif src != self.system:
+            self.foreign += 1  # another vehicle's (or a spoofed) message: never this vehicle's state
+            return False
         if kind == "LOCAL_POSITION_NED":
             x = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz], dtype=np.float64)
             if not np.all(np.isfinite(x)):
@@ -71,9 +94,8 @@ class VehicleState:
                 with self._lock:
                     self._yaw, self._yaw_at = float(msg.yaw), now
         elif kind == "HEARTBEAT":
-            if msg.type != mavlink.MAV_TYPE_GCS and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
-                self.heartbeat = Heartbeat(msg.get_srcSystem(), msg.get_srcComponent(), msg.base_mode,
-                                           msg.custom_mode, msg.system_status)
+            self.heartbeat = Heartbeat(msg.get_srcSystem(), msg.get_srcComponent(), msg.base_mode,
+                                       msg.custom_mode, msg.system_status)
         elif kind == "HOME_POSITION":
             vals = (msg.latitude, msg.longitude, msg.altitude, msg.x, msg.y, msg.z)
             if all(math.isfinite(v) for v in vals):

@@ -1,0 +1,117 @@
+"""Review: paths that failed open, each proven on real pymavlink endpoints (free loopback UDP ports) and fixed.
+
+The bridge runs in-process with :class:`SilentService` as its decider: a service that never answers (every
+decision is ``service_silent``, as a dead service's is). With it nothing the offboard side sends may reach the
+autopilot except the bridge's own hold; anything else that arrives there was forwarded unchecked.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from mavlink_bridge_procs import Peer, free_udp_port
+from rta_mavlink.bridge import Bridge, BridgeOptions
+from rta_mavlink.decider import NoDecision
+from rta_mavlink.mavlink_io import LinkSpec, mavlink
+from rta_mavlink import setpoints as S
+
+
+class SilentService:
+    """A decider whose service never answers: what a dead or partitioned service looks like to the bridge."""
+
+    lower = np.full(3, -3.0)
+    upper = np.full(3, 3.0)
+    alive = False
+
+    def __init__(self):
+        self.asked = 0
+
+    def publish_state(self, x) -> None:
+        pass
+
+    def decide(self, u_des, dt, wait):
+        self.asked += 1
+        raise NoDecision("service_silent", "the service is silent")
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.fixture()
+def rig():
+    """offboard Peer (245) -> in-process bridge -> autopilot Peer (system 1, a point-mass vehicle)."""
+    p_off, p_ap = free_udp_port(), free_udp_port()
+    autopilot = Peer(f"udpout:127.0.0.1:{p_ap}", 1, 1, vehicle=True, x0=(-10.0, 10.0, -5.0, 0.0, 0.0, 0.0))
+    offboard = Peer(f"udpin:127.0.0.1:{p_off}", 245, 190)
+    opts = BridgeOptions(offboard=LinkSpec("offboard", f"udpout:127.0.0.1:{p_off}"),
+                         autopilot=LinkSpec("autopilot", f"udpin:127.0.0.1:{p_ap}"), agent="uav1")
+    br = Bridge(opts, decider=SilentService()).start()
+    try:
+        offboard.wait_for(lambda m: m.get_type() == "HEARTBEAT")  # the vehicle's, through the bridge
+        yield offboard, autopilot, br
+    finally:
+        br.stop()
+        offboard.close()
+        autopilot.close()
+
+
+def _not_holds(msgs):
+    """Messages on the autopilot side other than the bridge's hold and STATUSTEXTs."""
+    out = []
+    for m in msgs:
+        if m.get_type() == "STATUSTEXT":
+            continue
+        if m.get_type() == S.LOCAL_TYPE and m.type_mask == S.HOLD_MASK and (m.vx, m.vy, m.vz) == (0.0, 0.0, 0.0):
+            continue
+        out.append(m)
+    return out
+
+
+CONTROL_MESSAGES = {
+    # full thrust, a 90° roll: PX4 and ArduPilot fly this in OFFBOARD / GUIDED
+    "SET_ATTITUDE_TARGET": lambda: mavlink.MAVLink_set_attitude_target_message(
+        0, 1, 1, 0b00000111, [0.7071, 0.7071, 0.0, 0.0], 0.0, 0.0, 0.0, 1.0),
+    "SET_ACTUATOR_CONTROL_TARGET": lambda: mavlink.MAVLink_set_actuator_control_target_message(
+        0, 0, 1, 1, [1.0] * 8),
+    "MANUAL_CONTROL": lambda: mavlink.MAVLink_manual_control_message(1, 1000, 1000, 1000, 0, 0),
+    "RC_CHANNELS_OVERRIDE": lambda: mavlink.MAVLink_rc_channels_override_message(1, 1, *([2000] * 8)),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(CONTROL_MESSAGES))
+def test_other_control_messages_are_never_forwarded_unchecked(rig, kind):
+    """Defect: only SET_POSITION_TARGET_* was filtered; an attitude/thrust, actuator, stick or RC-override
+    command went to the autopilot unchecked (the bridge's filter bypassed by another message type)."""
+    offboard, autopilot, br = rig
+    since = time.monotonic()
+    for _ in range(5):
+        offboard.send(CONTROL_MESSAGES[kind]())
+        time.sleep(0.02)
+    time.sleep(0.3)
+    arrived = [m for m in autopilot.messages(since=since) if m.get_type() == kind]
+    assert arrived == [], f"{kind} reached the autopilot unchecked"
+    assert br.counters.refused["unfiltered_control"] == 5
+    holds = [m for m in autopilot.messages(S.LOCAL_TYPE, since=since) if m.type_mask == S.HOLD_MASK]
+    assert holds and all((m.vx, m.vy, m.vz, m.yaw_rate) == (0.0, 0.0, 0.0, 0.0) for m in holds)
+    assert any("refused unfiltered_control" in t for _, t in br.counters.statustexts)
+
+
+def test_a_second_system_on_the_autopilot_link_is_not_this_vehicle(rig):
+    """Defect: LOCAL_POSITION_NED and HEARTBEAT from any system were taken as the vehicle's: another vehicle
+    (or a spoofer) on the autopilot link replaced the state the filter decided with, and the hold's target."""
+    offboard, autopilot, br = rig
+    p_ap = int(br.options.autopilot.url.rsplit(":", 1)[1])
+    other = Peer(f"udpout:127.0.0.1:{p_ap}", 2, 1, vehicle=True, x0=(500.0, 500.0, -50.0, 9.0, 9.0, 0.0))
+    try:
+        time.sleep(1.2)  # the other system's heartbeat and ~60 of its states reach the bridge
+        for _ in range(20):
+            x = br.state.fresh_state()
+            assert x is not None and abs(x[0] - (-10.0)) < 5.0 and abs(x[1] - 10.0) < 5.0, x
+            assert br.state.heartbeat.sysid == 1 and br.state.system == 1
+            time.sleep(0.02)
+        assert br.state.foreign >= 50
+    finally:
+        other.close()
