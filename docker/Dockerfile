@@ -31,4 +31,6 @@ EXPOSE 7447
 HEALTHCHECK --interval=10s --timeout=10s --start-period=90s --retries=3 \
     CMD ["rta-service", "health", "--connect", "tcp/127.0.0.1:7447", "--timeout", "5"]
 ENTRYPOINT ["rta-service"]
-CMD ["serve", "--config", "/etc/rta/service.toml", "--listen", "tcp/0.0.0.0:7447"]
+# standalone default (docker run -p 7447:7447 rta-service): peer mode, no config needed; compose
+# passes its own command (the mounted service.toml, client mode behind the router)
+CMD ["serve", "--scenario", "multirotor", "--listen", "tcp/0.0.0.0:7447"]
