@@ -239,13 +239,24 @@ def test_bridge_and_vehicle_meet_on_the_ports_they_name():
     assert sorted(exposed) == sorted(f"{port_of(flag(bridge, f))}/udp" for f in ("--autopilot", "--offboard"))
 
 
-def test_smoke_script_skips_clearly_without_a_daemon():
-    out = subprocess.run(["sh", str(DOCKER / "smoke.sh")], capture_output=True, text=True, timeout=120,
-                         env=dict(os.environ, PATH=f"/nonexistent:{os.environ['PATH']}"))
-    daemon = subprocess.run(["docker", "info"], capture_output=True, timeout=60).returncode == 0 \
-        if shutil.which("docker") else False
-    assert not daemon, "a Docker daemon is reachable here: run docker/smoke.sh itself"
-    assert out.returncode == 0 and out.stdout.startswith("SKIPPED:"), out.stdout + out.stderr
+@pytest.mark.parametrize("docker", ["absent", "no daemon"])
+def test_smoke_script_skips_clearly_without_a_daemon(tmp_path, docker):
+    """Without a docker command, or with one whose daemon does not answer (a stand-in ``docker`` whose
+    ``info`` fails, as here), it builds nothing, says SKIPPED and why, and exits 0."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for tool in ("sh", "dirname"):
+        os.symlink(shutil.which(tool), bin_dir / tool)
+    if docker == "no daemon":
+        fake = bin_dir / "docker"
+        fake.write_text("#!/bin/sh\n[ \"$1\" = info ] && exit 1\necho \"docker $*\" >> \"$0.calls\"\nexit 1\n")
+        fake.chmod(0o755)
+    out = subprocess.run([str(bin_dir / "sh"), str(DOCKER / "smoke.sh")], capture_output=True, text=True,
+                         timeout=60, env={"PATH": str(bin_dir)})
+    assert out.returncode == 0, out.stdout + out.stderr
+    reason = "no docker command" if docker == "absent" else "no Docker daemon reachable"
+    assert out.stdout.startswith("SKIPPED: ") and reason in out.stdout, out.stdout
+    assert not (bin_dir / "docker.calls").exists()  # nothing was built or run
 
 
 # ---------------------------------------------------------------------------------------- install steps
