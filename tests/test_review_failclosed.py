@@ -115,3 +115,22 @@ def test_a_second_system_on_the_autopilot_link_is_not_this_vehicle(rig):
         assert br.state.foreign >= 50
     finally:
         other.close()
+
+
+def test_a_setpoint_for_another_system_is_refused_before_any_decision(rig):
+    """Defect: a setpoint addressed to system 2 was decided against system 1's state and, when the service
+    passed it, forwarded byte for byte onto the autopilot link, where system 2 flies it unchecked."""
+    offboard, autopilot, br = rig
+    time.sleep(0.2)  # the vehicle's heartbeat and states have pinned system 1
+    assert br.state.heartbeat is not None and br.state.heartbeat.sysid == 1
+    asked = br.decider.asked
+    since = time.monotonic()
+    for _ in range(5):
+        offboard.send(mavlink.MAVLink_set_position_target_local_ned_message(
+            0, 2, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111000111, 0, 0, 0, 4.0, 0, 0, 0, 0, 0, 0, 0))
+        time.sleep(0.02)
+    time.sleep(0.3)
+    assert br.counters.refused["wrong_target"] == 5
+    assert br.decider.asked == asked, "the service was asked to decide another vehicle's setpoint"
+    assert [m for m in autopilot.messages(S.LOCAL_TYPE, since=since) if m.target_system == 2] == []
+    assert _not_holds(autopilot.messages(since=since)) == []

@@ -35,7 +35,7 @@ streamed at ``rate`` Hz, and a ``STATUSTEXT``): no decision within
 (``bad_reply``), stale state (``stale_state``: no ``LOCAL_POSITION_NED`` within
 ``state_timeout``), the offboard stream stopped (``offboard_lost``: no setpoint
 within ``offboard_timeout``), a refused setpoint (its reason: non-finite, out of
-range, wrong frame, …). The hold stream runs while the vehicle is armed (or its
+range, wrong frame, another motion command, addressed to another system, …). The hold stream runs while the vehicle is armed (or its
 arming is unknown) and stops when a fresh valid setpoint is decided again. A
 ``STATUSTEXT`` goes to both sides when an intervention starts and ends and at
 every change into or out of a fallback or hold.
@@ -219,6 +219,11 @@ class Bridge:
             self._last_target = (target, getattr(msg, "target_component", 0) or 1)
         x = self.state.fresh_state()
         try:
+            vehicle = self.state.system
+            if target and vehicle is not None and target != vehicle:
+                # decided against this vehicle's state, it would fly another vehicle unchecked
+                raise S.SetpointRefused("wrong_target", f"{msg.get_type()} is addressed to system {target}; this "
+                                                        f"bridge filters for system {vehicle} only")
             sp = S.parse(msg, x[:3] if x is not None else np.zeros(3), self.state.fresh_yaw(), self.state.home,
                          self.options.limits)
         except S.SetpointRefused as exc:
