@@ -169,6 +169,56 @@ def test_named_client_decides_its_own_agent_only(bridge, operator):
     assert counters(operator, "agent2")["requests"] == before
 
 
+def test_an_rtaclient_authenticates_with_its_own_zenoh_config_file(acl_stack):
+    """RTAClient(zenoh_config_file=...): the deployment's client file (user/password) as the session's base;
+    the same client without it is not let in by the router."""
+    c = RTAClient(connect=[acl_stack["router"]], mode="client", timeout=2.0, connect_timeout_ms=3000,
+                  zenoh_config_file=str(CONFIG / "zenoh-bridge.json5"))
+    try:
+        c.wait_ready(10.0)
+        reply = c.filter("agent1", X, [0.5, 0.0], 0.1, t=time.time())
+        assert reply.status == "ok" and np.allclose(reply.u, [0.5, 0.0])
+    finally:
+        c.close()
+    with pytest.raises(Exception):  # no credentials: the router refuses the session (or it never sees the service)
+        anon = RTAClient(connect=[acl_stack["router"]], mode="client", timeout=1.0, connect_timeout_ms=2000)
+        try:
+            anon.wait_ready(2.0)
+        finally:
+            anon.close()
+
+
+def test_a_missing_client_or_router_zenoh_config_file_is_a_clear_error(tmp_path):
+    from rta_service.service.config import ConfigError
+
+    with pytest.raises(ConfigError, match="no such Zenoh config file"):
+        RTAClient(connect=[ep(free_port())], mode="client", zenoh_config_file=str(tmp_path / "missing.json5"))
+    r = subprocess.run(rta("router", "--listen", ep(free_port()), "--zenoh-config", str(tmp_path / "missing.json5")),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "missing.json5" in r.stderr, (r.returncode, r.stderr)
+
+
+def test_the_router_takes_a_zenoh_config_file_as_its_base(tmp_path):
+    """rta-service router --zenoh-config: the file's keys apply (here: the admin space, which a status
+    query through the router then reaches), the flags' endpoints over it."""
+    (tmp_path / "router.json5").write_text('{ adminspace: { enabled: true, permissions: { read: true } } }')
+    port = free_port()
+    router = subprocess.Popen(rta("router", "--listen", ep(port), "--zenoh-config", str(tmp_path / "router.json5")),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = router.stdout.readline()
+        assert line.startswith("READY"), (line, router.stderr.read() if router.poll() is not None else "")
+        s = session(ep(port), None)
+        try:
+            replies = list(s.get("@/*/router/**", timeout=5.0))
+            assert any(r.ok is not None for r in replies), "the admin space the file enabled did not answer"
+        finally:
+            s.close()
+    finally:
+        router.terminate()
+        router.wait(15)
+
+
 def test_operator_may_not_ask_for_decisions(operator):
     before = counters(operator, "agent1")["requests"]
     with pytest.raises(RTAUnavailable):

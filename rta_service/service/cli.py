@@ -184,6 +184,7 @@ class RouterOptions:
     listen: list[str]
     connect: list[str]
     lease_ms: int = DEFAULT_LEASE_MS
+    zenoh_config: str | None = None  # a Zenoh json5 file as the base (access control, TLS; docs/deploy.md)
 
 
 def router_options(args) -> RouterOptions:
@@ -191,9 +192,13 @@ def router_options(args) -> RouterOptions:
     from rta_service.service.router import DEFAULT_ROUTER_LISTEN
 
     lease = flags.lease_ms("--lease-ms", args.lease_ms)
+    if args.zenoh_config:
+        from rta_service.service.config import zenoh_file_config
+
+        zenoh_file_config("--zenoh-config", args.zenoh_config)  # read and checked now: a bad file is a usage error
     return RouterOptions(flags.endpoints("--listen", args.listen) or [DEFAULT_ROUTER_LISTEN],
                          flags.endpoints("--connect", args.connect) or [],
-                         DEFAULT_LEASE_MS if lease is None else lease)
+                         DEFAULT_LEASE_MS if lease is None else lease, args.zenoh_config)
 
 
 def router_main(options: RouterOptions, stop: threading.Event | None = None) -> int:
@@ -205,7 +210,7 @@ def router_main(options: RouterOptions, stop: threading.Event | None = None) -> 
         stop = threading.Event()
         _install_signals(stop)
     try:
-        run_router(options.listen, options.connect, stop, lease_ms=options.lease_ms)
+        run_router(options.listen, options.connect, stop, lease_ms=options.lease_ms, config_file=options.zenoh_config)
     except Exception as exc:  # noqa: BLE001
         print(f"rta-service router: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
@@ -250,4 +255,6 @@ def add_commands(subparsers) -> None:
     flags.add_zenoh(r, listen_help="listen endpoint (default tcp/127.0.0.1:7446)",
                     connect_help="other routers to connect to")
     flags.add_lease(r)
+    r.add_argument("--zenoh-config", dest="zenoh_config", metavar="FILE",
+                   help="a Zenoh json5 config file as the router's base (access control, TLS, users; docs/deploy.md)")
     r.set_defaults(func=flags.command(router_options, router_main))

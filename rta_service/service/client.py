@@ -128,10 +128,13 @@ def _attachment(sample: Any) -> bytes | None:
 
 
 def _zconfig(mode: str, connect: list[str], listen: list[str] | None, connect_timeout_ms: int,
-             lease_ms: int = DEFAULT_LEASE_MS):
+             lease_ms: int = DEFAULT_LEASE_MS, config_file: str | None = None):
     import zenoh
 
-    c = zenoh.Config()
+    from rta_service.service.config import zenoh_file_config
+
+    # the file (TLS, user/password; docs/deploy.md) as the base, the client's own keys over it
+    c = zenoh_file_config("zenoh_config_file", config_file) if config_file else zenoh.Config()
     apply_lease(c, lease_ms)
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -177,7 +180,8 @@ class RTAClient:
 
     def __init__(self, connect: list[str] | str | None = None, service: str = "rta", *, mode: str = "peer",
                  listen: list[str] | None = None, timeout: float = 1.0, encoding: str = "json", retries: int = 0,
-                 connect_timeout_ms: int = -1, lease_ms: int = DEFAULT_LEASE_MS, session=None):
+                 connect_timeout_ms: int = -1, lease_ms: int = DEFAULT_LEASE_MS, session=None,
+                 zenoh_config_file: str | None = None):
         import zenoh
 
         self._zenoh = zenoh
@@ -195,7 +199,7 @@ class RTAClient:
         lease_ms = check_lease_ms("lease_ms", lease_ms)
         self._own_session = session is None
         self.session = session if session is not None else zenoh.open(
-            _zconfig(mode, connect or [], listen, connect_timeout_ms, lease_ms))
+            _zconfig(mode, connect or [], listen, connect_timeout_ms, lease_ms, zenoh_config_file))
         self._seq: dict[str, int] = {}
         self._alive = threading.Event()
         self._alive_count = 0
@@ -314,7 +318,7 @@ class RTAClient:
         """Send a pre-encoded team request body; ``agents``: those the reply must answer (fail closed)."""
         out, enc, att = self._query(self.keys.team_filter, payload, self.timeout if timeout is None else timeout, encoding)
         obj = self._decode(out, enc)
-        entries = parse_team_reply(obj, agents)
+        entries = parse_team_reply(obj, agents, check_replies=False)  # each reply: FilterReply.from_message checks it
         replica, term = _decider(att)
         replies, errors = {}, {}
         for a, e in entries.items():
