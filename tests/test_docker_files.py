@@ -175,9 +175,7 @@ def mounted(name: str, container_path: str) -> pathlib.Path:
     pytest.fail(f"{name}: {container_path} is not mounted (volumes {COMPOSE['services'][name].get('volumes')})")
 
 
-OURS = ["rta-service-1", "rta-service-2", "vehicle",
-        pytest.param("bridge", marks=pytest.mark.xfail(strict=True, reason=(
-            "rta-mavlink-bridge has no --zenoh-config yet: it cannot authenticate at the router (engineer D2)")))]
+OURS = ["rta-service-1", "rta-service-2", "vehicle", "bridge"]
 
 
 @pytest.mark.parametrize("name", OURS)

@@ -86,6 +86,7 @@ class BridgeOptions:
     limits: S.Limits = S.Limits()
     component: int = 191  # the bridge's component id in its STATUSTEXTs (MAV_COMP_ID_ONBOARD_COMPUTER)
     ready_timeout: float = 30.0
+    zenoh_config: str | None = None  # a Zenoh json5 file as the session's base (user/password, TLS; docs/deploy.md)
     filter_setpoints: bool = True  # False: a plain proxy (the latency benchmark's baseline), nothing decided
     scenario_options: dict = field(default_factory=dict)  # the service's [scenario] options (fence, keep-outs)
 

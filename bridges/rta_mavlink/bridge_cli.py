@@ -90,7 +90,11 @@ def options_from_args(args: argparse.Namespace) -> RunOptions:
         rate=_positive("--rate", args.rate, 50.0), deadline=_positive("--deadline", args.deadline, 0.1),
         offboard_timeout=_positive("--offboard-timeout", args.offboard_timeout, 0.5),
         state_timeout=_positive("--state-timeout", args.state_timeout, 0.2),
-        scenario_options=opts)
+        scenario_options=opts, zenoh_config=args.zenoh_config)
+    if args.zenoh_config:
+        from rta_service.service.config import zenoh_file_config
+
+        zenoh_file_config("--zenoh-config", args.zenoh_config)  # read and checked now: a bad file is a usage error
     if args.fence == "vehicle" and not args.service_config:
         raise ConfigError("--fence", "vehicle: give --service-config too (the fence the service enforces, to compare)")
     if args.n_vehicles < 1:
@@ -119,6 +123,8 @@ def add_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-mode", dest="zenoh_mode", choices=("peer", "client"),
                    help="Zenoh mode (default peer; client: --connect is a router)")
     flags.add_lease(p)
+    p.add_argument("--zenoh-config", dest="zenoh_config", metavar="FILE",
+                   help="a Zenoh json5 config file as the base of the bridge's session (user/password, TLS; docs/deploy.md)")
     for side in ("offboard", "autopilot"):
         p.add_argument(f"--{side}-key", dest=f"{side}_key", metavar="FILE",
                        help=f"sign the {side} link with this key (64 hex digits or 32 bytes) and require signed messages on it")
@@ -186,7 +192,8 @@ def main(run: RunOptions, stop: threading.Event | None = None) -> int:
                 print(f"{PROG}: the vehicle's fence is not the service's ({why}): write the service config from it "
                       f"with --write-service-config and restart the service", file=sys.stderr)
                 return 2
-        decider = ServiceDecider(o.agent, list(o.connect), o.service, o.zenoh_mode, o.lease_ms, o.ready_timeout)
+        decider = ServiceDecider(o.agent, list(o.connect), o.service, o.zenoh_mode, o.lease_ms, o.ready_timeout,
+                                 o.zenoh_config)
         try:
             bridge = Bridge(o, decider, geometry.path_checker(o.scenario_options))
         except Exception:

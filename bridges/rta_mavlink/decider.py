@@ -46,9 +46,10 @@ class ServiceDecider:
     """Streams one vehicle's state and desired accelerations to the service and waits for each decision."""
 
     def __init__(self, agent: str, connect: list[str], service: str = "rta", mode: str = "peer",
-                 lease_ms: int = 1000, ready_timeout: float = 30.0):
+                 lease_ms: int = 1000, ready_timeout: float = 30.0, zenoh_config: str | None = None):
         self.agent = agent
-        self.client = RTAClient(connect=list(connect), service=service, mode=mode, timeout=5.0, lease_ms=lease_ms)
+        self.client = RTAClient(connect=list(connect), service=service, mode=mode, timeout=5.0, lease_ms=lease_ms,
+                                zenoh_config_file=zenoh_config)
         try:
             self.client.wait_ready(ready_timeout)
             status = self.client.status(timeout=5.0)
