@@ -103,10 +103,11 @@ def team_request(seq: int, t: float, x, u_des: dict, dt: float, seqs: dict | Non
             "x": np.asarray(x, dtype=np.float64).ravel().tolist(), "dt": float(dt), "agents": agents}
 
 
-def parse_team_reply(obj: Any, agents) -> dict:
+def parse_team_reply(obj: Any, agents, check_replies: bool = True) -> dict:
     """Check a team reply (client side): every agent asked for is there, each entry a reply that
-    :func:`protocol.parse_reply` accepts or an error object. Returns ``{agent: entry}``; raises
-    ProtocolError (fail closed: a missing agent or a malformed command is never handed on)."""
+    :func:`protocol.parse_reply` accepts (``check_replies=False``: the caller checks them itself) or
+    an error object. Returns ``{agent: entry}``; raises ProtocolError (fail closed: a missing agent or
+    a malformed command is never handed on)."""
     P.check_version(obj)
     P.get_int(obj, "seq")
     got = obj.get("agents")
@@ -123,7 +124,7 @@ def parse_team_reply(obj: Any, agents) -> dict:
                 raise P.ProtocolError(P.E_TYPE, f"team reply entry {a!r}: 'error' must be a code")
             out[a] = entry
         else:
-            out[a] = P.parse_reply(entry)
+            out[a] = P.parse_reply(entry) if check_replies else entry
     return out
 
 
@@ -152,6 +153,7 @@ class TeamRequests:
         self._team_locks: dict[int, threading.Lock] = {}  # group key -> guards its TeamFilter's state buffer
         self._compiling: set[int] = set()
         self._lock = threading.Lock()
+        self._bounds: dict[str, tuple[list, list]] = {}  # agent -> its filter's control bounds, as floats
         self._groups = self._group_agents()
         for key, _ in self._groups.values():
             self._team_locks.setdefault(key, threading.Lock())
@@ -374,10 +376,11 @@ class TeamRequests:
         """Finite, of the control size, within the agent filter's control bounds."""
         if len(u) != self.host.control_dim or not all(map(math.isfinite, u)):
             return False
-        system = getattr(rt.rta, "system", None)
-        lo, hi = getattr(system, "control_lower", None), getattr(system, "control_upper", None)
-        ua = np.asarray(u)
-        return bool((lo is None or np.all(ua >= lo)) and (hi is None or np.all(ua <= hi)))
+        bounds = self._bounds.get(rt.name)
+        if bounds is None:
+            bounds = self._bounds[rt.name] = _bounds_of(rt.rta, self.host.control_dim)
+        lo, hi = bounds
+        return all(a <= v <= b for a, v, b in zip(lo, u, hi))
 
     def _finish(self, m: _Member, req: TeamRequest, payload: bytes, now: float, lat: float) -> None:
         """Counters, bookkeeping and the audit record of a decided (or fail-safe) member; caller holds its lock."""
@@ -404,6 +407,15 @@ class TeamRequests:
         rt.latencies.append(lat)
         rt.last_reply = reply
         host._record(AF.DECIDE, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, reply)
+
+
+def _bounds_of(filt: Any, m: int) -> tuple[list, list]:
+    """The filter's control bounds as two lists of m floats (unbounded: -inf / inf)."""
+    system = getattr(filt, "system", None)
+    lo, hi = getattr(system, "control_lower", None), getattr(system, "control_upper", None)
+    lo = np.broadcast_to(np.asarray(-np.inf if lo is None else lo, dtype=np.float64), (m,)).tolist()
+    hi = np.broadcast_to(np.asarray(np.inf if hi is None else hi, dtype=np.float64), (m,)).tolist()
+    return lo, hi
 
 
 def _all_finite(entries: dict, lat: float) -> bool:
