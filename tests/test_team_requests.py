@@ -351,3 +351,12 @@ def test_team_request_over_zenoh(served):
     with pytest.raises(RTARequestError) as exc:
         c.filter_team_raw(bad, [agents[0]])
     assert exc.value.code == P.E_LENGTH
+
+
+def test_the_team_key_is_built_in_keyexpr_and_left_alone_by_the_per_agent_filter():
+    from rta_service.service.keyexpr import ANY_AGENT, ServiceKeys, is_team
+
+    k = ServiceKeys("svc")
+    assert k.team_filter == "rta/svc/team/filter" and is_team(k.team_filter)
+    assert not any(is_team(key) for key in (k.filter("deputy1"), k.filter(ANY_AGENT), k.agent_reset("team"),
+                                            k.state("team"), "rta/svc/team/filter/x"))
