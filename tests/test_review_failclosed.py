@@ -134,3 +134,43 @@ def test_a_setpoint_for_another_system_is_refused_before_any_decision(rig):
     assert br.decider.asked == asked, "the service was asked to decide another vehicle's setpoint"
     assert [m for m in autopilot.messages(S.LOCAL_TYPE, since=since) if m.target_system == 2] == []
     assert _not_holds(autopilot.messages(since=since)) == []
+
+
+# ---------------------------------------------------------------------------------------------- FMU placement
+def _oscillator_that_computes_its_start(tmp_path):
+    """The third-party Acme oscillator (FMI 2.0), as a vendor's variant whose initialisation sets its own
+    start (pos = 1, vel = 0) over the start values written before it: every call still says OK."""
+    import pathlib
+    import shutil
+
+    from rta_service.fmu import build_fmu
+
+    src = pathlib.Path(__file__).resolve().parent / "thirdparty_fmus"
+    work = tmp_path / "src"
+    shutil.copytree(src, work)
+    c = work / "acme_oscillator" / "oscillator.c"
+    text = c.read_text()
+    old = "    o->mode = MODE_STEP;\n"
+    assert old in text
+    c.write_text(text.replace(old, "    o->pos = 1.0; o->vel = 0.0;  /* its own initial state */\n" + old))
+    return build_fmu(tmp_path / "out", model=str(work / "acme_oscillator"), fmi_version="2.0")
+
+
+def test_an_fmu_that_does_not_start_where_placed_is_a_failure_not_a_rollout(tmp_path):
+    """Defect: the propagator placed x0 through the state's start values and trusted the FMU's OK: an FMU
+    that initialises elsewhere rolled out from its own state, every step ok (a trajectory of another start)."""
+    from rta_service.fmu import FMUPlacementError, FMUPropagator
+
+    path = _oscillator_that_computes_its_start(tmp_path)
+    prop = FMUPropagator(path)  # no x0: nothing to check yet
+    try:
+        x0 = np.array([-0.3, 0.2])
+        x1 = prop.step(x0, np.zeros(1), 0.05)
+        assert prop.last_ok is False and np.all(np.isnan(x1)), (prop.last_ok, x1)
+        assert "do not place the state" in prop.last_error
+        with pytest.raises(FMUPlacementError, match="do not place the state"):
+            prop.reset(x0)
+    finally:
+        prop.close()
+    with pytest.raises(FMUPlacementError, match=r"x0 = \[-0.3, 0.2\]"):
+        FMUPropagator(path, x0=[-0.3, 0.2])

@@ -62,6 +62,20 @@ class FMUNonFiniteError(FMUCallError):
         self.status = 0
 
 
+class FMUPlacementError(FMUCallError):
+    """Every FMI call said OK, but after initialisation from ``x0`` the FMU's state is not ``x0``: its
+    state setters (start values) do not place the state (e.g. it computes its initial state itself).
+
+    Fail closed: a rollout from such a placement starts elsewhere than asked, so it is a failed call
+    (``ok=False``; at construction or ``reset`` it raises). Name setters that do: ``state_setters=[...]``.
+    """
+
+    def __init__(self, detail: str, function: str = ""):
+        FMUError.__init__(self, detail)
+        self.function = function
+        self.status = 0
+
+
 class FMUBuildError(FMUError):
     """Compiling a source FMU failed."""
 

@@ -33,11 +33,13 @@ from collections.abc import Mapping
 import numpy as np
 
 from .bindings import OK_MAX, log_tail
-from .errors import FMUCallError, FMUNonFiniteError
+from .errors import FMUCallError, FMUNonFiniteError, FMUPlacementError
 from .layout import flat_value, vr_array
 from .model import ResolvedModel
 
 _c_double_p = ctypes.POINTER(ctypes.c_double)
+# the state read back after initialising from x0 must equal x0 up to rounding (a start value passed through)
+PLACE_RTOL, PLACE_ATOL = 1e-9, 1e-12
 
 
 def finite(a: np.ndarray) -> bool:
@@ -146,6 +148,18 @@ class FMUInstance:
             self.write_setters(x0)
         api.enter_init(tol, start_time)
         api.exit_init()
+        if x0 is not None:
+            self._check_placed(np.asarray(x0, np.float64).reshape(-1))
+
+    def _check_placed(self, x0: np.ndarray) -> None:
+        """The FMU's word that it starts at ``x0`` is not taken: its state is read back and compared."""
+        x = self.read_state()
+        if x.shape != x0.shape or not np.allclose(x, x0, rtol=PLACE_RTOL, atol=PLACE_ATOL, equal_nan=False):
+            raise FMUPlacementError(
+                f"{self.label}: after initialisation from x0 = {x0.tolist()} the FMU's state is {x.tolist()} "
+                "(every call said OK): its state setters "
+                f"({', '.join(v.name for v in self.model.setters)}) do not place the state; name setters "
+                "that do: state_setters=[...]", self.api.GET)
 
     def reinitialize(self, x0, parameters: Mapping[str, float], overrides, start_time: float) -> None:
         """Reset the instance, then :meth:`initialize`."""
