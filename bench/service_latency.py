@@ -20,6 +20,7 @@ time per request.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import signal
@@ -99,7 +100,7 @@ def paced(fn, n: int, period: float) -> list[float]:
     return lat
 
 
-def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: str) -> dict:
+def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: str, flush_records: int | None = None) -> dict:
     """A ServiceHost's time per request with the audit log on and off (same process, interleaved)."""
     from rta_service.service import protocol as P
     from rta_service.service.config import ServiceConfig
@@ -112,6 +113,8 @@ def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: st
         cfg = ServiceConfig(scenario=spec, scenario_options=dict(options), agents=[list(sc.agents)[0]])  # one agent: one build
         if mode == "on":
             cfg.audit.path = os.path.join(tmpdir, "inprocess-audit.log")
+            if flush_records:
+                cfg.audit.flush_records = flush_records
         hosts[mode] = h = ServiceHost(sc, cfg)
         h.warmup()
         h.start()
@@ -122,6 +125,19 @@ def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: st
     seq = {"off": 0, "on": 0}
     wall = {"off": [], "on": []}
     cpu = {"off": [], "on": []}  # the process's CPU time (every thread: the writer's encoding and writes too)
+    # where the CPU goes (perf counters): the deciding (this) thread, the audit writer thread, the cyclic GC
+    main_cpu, gc_cpu = {"off": [], "on": []}, {"off": [], "on": []}
+    writer_cpu: list[float] = []
+    writer_clock = time.pthread_getcpuclockid(hosts["on"].audit._thread.ident)
+    gc_spent = [0.0, 0.0]  # [CPU seconds in collections, start of the current one]
+
+    def on_gc(phase, info):
+        if phase == "start":
+            gc_spent[1] = time.process_time()
+        else:
+            gc_spent[0] += time.process_time() - gc_spent[1]
+
+    gc.callbacks.append(on_gc)
     for r in range(rounds):
         for mode in (("off", "on") if r % 2 == 0 else ("on", "off")):
             h = hosts[mode]
@@ -129,17 +145,23 @@ def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: st
             for _ in range(n):
                 seq[mode] += 1
                 bodies.append(P.encode_filter_request(seq[mode], seq[mode] * dt, x, u, dt))
-            c0, t0 = time.process_time(), time.perf_counter()
+            w0, g0 = time.clock_gettime(writer_clock), gc_spent[0]
+            c0, m0, t0 = time.process_time(), time.thread_time(), time.perf_counter()
             for b in bodies:
                 ok, _, _ = h.handle_filter(agent, b, None)
                 assert ok
             t1 = time.perf_counter()
+            m1 = time.thread_time()
             if mode == "on":  # the round's records written before the round ends: their CPU is this round's
                 end = time.monotonic() + 10
                 while h.audit.written < seq["on"] and time.monotonic() < end:  # (not status(): it costs CPU itself)
                     time.sleep(0.002)
+                writer_cpu.append((time.clock_gettime(writer_clock) - w0) / n * 1e6)
             cpu[mode].append((time.process_time() - c0) / n * 1e6)
             wall[mode].append((t1 - t0) / n * 1e6)
+            main_cpu[mode].append((m1 - m0) / n * 1e6)
+            gc_cpu[mode].append((gc_spent[0] - g0) / n * 1e6)
+    gc.callbacks.remove(on_gc)
     written = hosts["on"].status()["audit"]
     for h in hosts.values():
         h.stop()
@@ -150,7 +172,11 @@ def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: st
             "cpu_overhead_fraction": round(frac["cpu"], 4),
             "wall_off_us_per_request": round(med["wall"]["off"], 2), "wall_on_us_per_request": round(med["wall"]["on"], 2),
             "wall_overhead_fraction": round(frac["wall"], 4),
+            "cpu_spread_us": {m: [round(float(np.percentile(cpu[m], q)), 1) for q in (25, 75)] for m in cpu},
             "rounds_cpu_off_us": [round(v, 1) for v in cpu["off"]], "rounds_cpu_on_us": [round(v, 1) for v in cpu["on"]],
+            "where_us_per_request": {"deciding_thread": {m: round(float(np.median(main_cpu[m])), 2) for m in main_cpu},
+                                     "writer_thread_on": round(float(np.median(writer_cpu)), 2),
+                                     "gc": {m: round(float(np.median(gc_cpu[m])), 2) for m in gc_cpu}},
             "records_written": written["records_written"], "dropped": written["dropped"],
             "record_costs": record_costs(hosts["on"], agent, x, u, dt, tmpdir),
             "target_le_10pct": frac["cpu"] <= 0.10}
@@ -261,6 +287,8 @@ def main() -> int:
     ap.add_argument("--inflight", type=int, default=16)
     ap.add_argument("--rounds", type=int, default=10, help="interleaved rounds of the audit A/B")
     ap.add_argument("--audit-only", dest="audit_only", action="store_true", help="run only the audit A/B")
+    ap.add_argument("--no-zenoh", dest="no_zenoh", action="store_true",
+                    help="with --audit-only: the in-process A/B only (no served processes)")
     ap.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--echo-size", type=int, default=300, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -298,7 +326,8 @@ def main() -> int:
                    "load_average": os.getloadavg(),
                    "audit_ab_inprocess": audit_ab_inprocess(spec, {"n_agents": 5} if ":" in spec else {}, a.n // a.rounds,
                                                             a.rounds, tmpdir),
-                   "audit_ab_zenoh": audit_ab_zenoh(None, spec, main_cfg, a.n // a.rounds, a.rounds, tmpdir)}
+                   "audit_ab_zenoh": None if a.no_zenoh else audit_ab_zenoh(None, spec, main_cfg, a.n // a.rounds,
+                                                                             a.rounds, tmpdir)}
         os.unlink(main_cfg)
         print(json.dumps(out, indent=2))
         return 0

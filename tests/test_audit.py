@@ -382,3 +382,159 @@ def test_float64_round_trip_is_bit_exact(tmp_path):
     req = P.decode_filter_request(body, P.JSON, SC.state_dim, 2)
     assert bits(r["x"]) == bits(req.x) and bits(r["u_des"]) == bits(req.u_des)
     assert bits([r["t"], r["dt"]]) == bits([req.t, req.dt])
+
+
+# ---------------------------------------------------------------- format 2: column blocks
+def _f64(bits_hex: str) -> float:
+    return float(np.frombuffer(bytes.fromhex(bits_hex), dtype=">f8")[0])
+
+
+NAN_PAYLOAD = _f64("7ff8000000000123")  # a NaN with payload bits: it must come back with the same 8 bytes
+
+
+def _awkward_records() -> list[tuple]:
+    """Queued record tuples (host order) mixing every shape the writer meets in one block: decisions with
+    arrays and lists, float32 inputs, a refusal without a reply (None vectors), a reset (almost all None),
+    two different sets of constraint names, awkward floats everywhere."""
+    odd = [5e-324, -0.0, float("inf"), -float("inf"), NAN_PAYLOAD, 1.0 / 3.0, 1.7976931348623157e308]
+    r1 = {"u": [0.1, -0.0], "values": {"wall": NAN_PAYLOAD, "speed": 5e-324}, "active": ["wall"], "status": "ok",
+          "fallback": None, "intervening": True, "latency_us": 1.0 / 3.0, "stale": ["agent2"]}
+    r2 = {"u": [float("inf"), 2.0], "values": {"other": -0.0}, "active": [], "status": "relaxed",
+          "fallback": "backup", "intervening": False, "latency_us": 7.0}
+    return [
+        (F.DECIDE, F.OP_FILTER, "agent1", 1, 1e-300, np.array(odd), np.array([0.1 / 3.0, -0.0]), 0.05 + 1e-17, r1,
+         None, None, 1.5e9),
+        (F.DECIDE, F.OP_DESIRED, "agent1", 2, 0.1, list(odd), [1, 2], 0.05, r2, None, None, 1.5e9 + 1),
+        (F.REFUSED, F.OP_FILTER, "agent1", 3, None, None, [NAN_PAYLOAD, 0.0], None, None, "invalid_input", "x: NaN",
+         1.5e9 + 2),
+        (F.RESET, F.OP_RESET, "*", None, None, None, None, None, None, None, None, 1.5e9 + 3),
+        (F.DECIDE, F.OP_FILTER, "agent1", 4, 0.2, np.array(odd[:6], dtype=np.float32), np.zeros(2), 0.05,
+         dict(r1, values={}), None, None, 1.5e9 + 4),
+    ]
+
+
+def _expected(rec: tuple, number: int) -> dict:
+    kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at = rec
+    want = {"kind": kind, "record": number, "op": op, "agent": agent, "seq": seq, "t": t, "at": at, "dt": dt,
+            "x": x, "u_des": u_des, "code": code, "message": message}
+    for f in ("u", "values", "active", "status", "fallback", "intervening", "latency_us", "stale"):
+        want[f] = None if reply is None else reply.get(f)
+    return want
+
+
+def _same_bits(got, want) -> bool:
+    """Equal, floats by their 8 bytes (NaN payload, -0.0), vectors element by element as float64."""
+    if isinstance(want, np.ndarray):
+        want = want.astype(np.float64).tolist()
+    if isinstance(want, dict):
+        return isinstance(got, dict) and list(got) == list(want) and all(_same_bits(got[k], want[k]) for k in want)
+    if isinstance(want, (list, tuple)):
+        return isinstance(got, list) and len(got) == len(want) and all(map(_same_bits, got, want))
+    if isinstance(want, float) or (isinstance(want, int) and isinstance(got, float)):
+        return isinstance(got, float) and bits([got]) == bits([want])
+    return got == want and type(got) is type(want)
+
+
+def _raw_frames(path: str) -> list[dict]:
+    import msgpack
+
+    data, off, out = open(path, "rb").read(), 0, []
+    while off < len(data):
+        _, length, _ = F._FRAME.unpack_from(data, off)
+        out.append(msgpack.unpackb(data[off + F.FRAME_OVERHEAD:off + F.FRAME_OVERHEAD + length], raw=False))
+        off += F.FRAME_OVERHEAD + length
+    return out
+
+
+def _write_awkward_log(path: str) -> list[tuple]:
+    from rta_service.service.audit import AuditLog
+    from rta_service.service.config import AuditSettings
+
+    recs = _awkward_records()
+    log = AuditLog(AuditSettings(path=path, flush_records=10**4, flush_ms=60000), {"test": True})
+    for r in recs:
+        log.put(r)
+    log.close()  # one block: the writer's own encoder, not the tools' slow path
+    return recs
+
+
+def test_a_column_block_keeps_every_field_bit_exact(tmp_path):
+    path = str(tmp_path / "c.log")
+    recs = _write_awkward_log(path)
+    header, blk = _raw_frames(path)
+    assert header["format"] == F.FORMAT_VERSION == 2 and "columns" in blk and "records" not in blk
+    assert blk["n"] == 5 and blk["columns"]["x"][0] == [7, 7, -1, -1, 6]  # one float64 buffer a vector field
+    lf = F.read_log(path)
+    assert [r["record"] for r in lf.records] == [0, 1, 2, 3, 4]
+    for got, rec in zip(lf.records, recs, strict=True):
+        want = _expected(rec, got["record"])
+        assert set(got) == set(F.FIELDS) | {"instance", "replica"}
+        for f in F.FIELDS:
+            assert _same_bits(got[f], want[f]), (f, got[f], want[f])
+    # the tools' slow path (record maps) writes the same block
+    again = F.from_columns(F.block(lf.records))
+    for got, ref in zip(again, lf.records, strict=True):
+        assert all(_same_bits(got[f], ref[f]) for f in F.FIELDS)
+
+
+def _rewrite_block(src: str, dst: str, change) -> None:
+    """Copy a log with its block's columns changed and the CRC recomputed (a frame that is whole, but lies)."""
+    header, blk = _raw_frames(src)
+    change(blk)
+    open(dst, "wb").write(F.frame(header) + F.frame(blk))
+
+
+@pytest.mark.parametrize("name, change, says", [
+    ("short x bytes", lambda b: b["columns"]["x"].__setitem__(1, b["columns"]["x"][1][:-8]), "column 'x'"),
+    ("a lost agent", lambda b: b["columns"]["agent"].pop(), "column 'agent'"),
+    ("a count too high", lambda b: b.__setitem__("n", b["n"] + 1), "entries for 6 records"),
+    ("a name set not held", lambda b: b["columns"]["values"][0].__setitem__(0, 7), "list index out of range"),
+    ("values bytes for other names", lambda b: b["names"][0].append("extra"), "column 'values'"),
+    ("a missing column", lambda b: b["columns"].pop("u_des"), "without the columns ['u_des']"),
+    ("a record number that is not one", lambda b: b["columns"]["record"].__setitem__(0, 0.5), "number"),
+])
+def test_a_corrupted_column_block_is_refused(tmp_path, name, change, says):
+    src = str(tmp_path / "good.log")
+    _write_awkward_log(src)
+    bad = str(tmp_path / "bad.log")
+    _rewrite_block(src, bad, change)
+    with pytest.raises(F.AuditFormatError, match="frame 1") as ei:
+        F.read_log(bad)
+    assert says in str(ei.value)
+    status, report = R.replay([bad])
+    assert status == 2 and report["records"] == 0 and "frame 1" in report["errors"][0]
+
+
+def test_a_bit_flip_in_a_column_block_is_refused(tmp_path):
+    src = str(tmp_path / "good.log")
+    _write_awkward_log(src)
+    data = bytearray(open(src, "rb").read())
+    data[-20] ^= 0x01  # inside the block's vector bytes
+    bad = tmp_path / "flip.log"
+    bad.write_bytes(bytes(data))
+    status, report = R.replay([str(bad)])
+    assert status == 2 and "CRC" in report["errors"][0]
+
+
+def test_format_1_logs_are_still_read_and_replayed(tmp_path):
+    """A log written by the previous version (an array a record) replays bit-identical."""
+    path = str(tmp_path / "new.log")
+    host = _host(path)
+    _decide(host, 3, u=SMALL)
+    _decide(host, 3, u=BIG, first=3)
+    host.stop()
+    lf = F.read_log(path)
+    names: dict = {}
+    wire = [F.to_wire(r, names) for r in lf.records]
+    v1 = F.frame(dict(lf.header, format=1)) + F.frame({"kind": "block", "records": wire, "names": [list(k) for k in names],
+                                                      "instance": None, "replica": None, "dropped": {}})
+    old = tmp_path / "old.log"
+    old.write_bytes(v1)
+    back = F.read_log(str(old))
+    assert back.header["format"] == 1 and len(back.records) == 6
+    assert all(_same_bits(a[f], b[f]) for a, b in zip(back.records, lf.records, strict=True) for f in F.FIELDS)
+    status, report = R.replay([str(old)])
+    assert status == 0 and report["identical"] == 6, report
+    old.write_bytes(F.frame(dict(lf.header, format=3)))  # a version this replay does not know: refused
+    status, report = R.replay([str(old)])
+    assert status == 2 and "audit format 3" in report["errors"][0]

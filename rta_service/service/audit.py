@@ -5,7 +5,9 @@ arrays and the reply dict, which nothing changes afterwards): no encoding, no I/
 appends to a bounded deque and, once ``flush_records`` are pending, sets an event. The writer
 thread wakes on that event or after ``flush_ms``, takes every pending record, numbers them
 (``record``: one counter per service run, so a file's records are in decision order), encodes them
-as one block (:mod:`~rta_service.service.audit_format`) and writes it with one ``os.write``.
+as one column block (:func:`~rta_service.service.audit_format.columns`: a field's values for the
+whole block at once, so the writer's CPU, taken from the deciding threads by the interpreter lock,
+is a few C loops a block rather than Python work a record) and writes it with one ``os.write``.
 
 Failure never reaches a decision: a full queue (the writer fell behind), a failed write (a full or
 failing disk) or a closed log count the record as **dropped** (the status' ``audit`` section, a
@@ -36,7 +38,6 @@ import uuid
 from typing import Any, Callable
 
 from rta_service.service import audit_format as F
-from rta_service.service.audit_format import f64_bytes
 from rta_service.service.config import AuditSettings, ConfigError
 
 log = logging.getLogger("rta_service.service")
@@ -169,7 +170,7 @@ class AuditLog:
                 "dropped": self.dropped, "pending": len(self._q), "last_error": self.last_error,
                 "file_index": self._file_index, "file_bytes": self._size, "max_bytes": self.settings.max_bytes,
                 "keep": self.settings.keep, "flush_records": self.settings.flush_records,
-                "flush_ms": self.settings.flush_ms, "format": f"msgpack frames v{F.FORMAT_VERSION}"}
+                "flush_ms": self.settings.flush_ms, "format": f"msgpack column frames v{F.FORMAT_VERSION}"}
 
     # ------------------------------------------------------------------ the writer thread
     def _run(self) -> None:
@@ -194,32 +195,16 @@ class AuditLog:
         except Exception:  # noqa: BLE001
             instance, replica = None, None
         first = self._record_no
-        names: dict[tuple, int] = {}
-        body = [self._encode(r, first + i, names) for i, r in enumerate(recs)]
+        payload = F.columns(recs, range(first, first + len(recs)))  # one column a field: C loops, not a loop a record
         self._record_no += len(recs)
-        block = F.frame({"kind": "block", "records": body, "names": [list(k) for k in names],
-                         "instance": instance, "replica": replica, "dropped": drops})
+        payload.update(kind="block", instance=instance, replica=replica, dropped=drops)
+        block = F.frame(payload)
         if not self._write(block, instance, replica, first):
             lost = collections.Counter(r[2] for r in recs)
             lost.update(drops)  # the drops this block was to report are reported by the next one
             self._drop(dict(lost), self.last_error or "write failed", count=len(recs))
             return
         self.written += len(recs)
-
-    @staticmethod
-    def _encode(r: Record, n: int, names: dict[tuple, int]) -> tuple:
-        """A queued record as its wire array (audit_format.FIELDS order; vectors as float64 bytes)."""
-        kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at = r
-        head = (kind, n, op, agent, seq, t, at, dt, f64_bytes(x), f64_bytes(u_des))
-        if reply is None:
-            return head + (None, None, None, None, None, None, None, None, code, message)
-        vals = reply["values"]
-        keys = tuple(vals)
-        i = names.get(keys)
-        if i is None:
-            i = names[keys] = len(names)
-        return head + (f64_bytes(reply["u"]), (i, f64_bytes(list(vals.values()))), reply["active"], reply["status"],
-                       reply["fallback"], reply["intervening"], reply["latency_us"], reply.get("stale"), code, message)
 
     # ------------------------------------------------------------------ files
     def _header_frame(self, first_record: int, instance=None, replica=None) -> bytes:

@@ -2,22 +2,29 @@
 
 A file is a sequence of frames. A frame is ``MAGIC`` (4 bytes), the payload length and the payload's
 CRC-32 (big-endian unsigned 32-bit each), then the payload: one msgpack map. The first frame of a
-file is the header (``{"kind": "header", ...}``: what replay needs to rebuild the filters); every
-other frame is a block of the records the writer flushed together::
+file is the header (``{"kind": "header", "format": 2, ...}``: what replay needs to rebuild the
+filters); every other frame is a block of the records the writer flushed together, stored by
+column (format 2)::
 
-    {"kind": "block", "records": [[...], ...], "names": [[constraint names], ...],
+    {"kind": "block", "n": records, "columns": {field: column}, "names": [[constraint names], ...],
      "instance": zid, "replica": {...} | None, "dropped": {agent: n}}
 
-A record on the wire is an array in :data:`FIELDS` order; its vectors (``x``, ``u_des``, ``u``,
-the ``values``) are raw little-endian float64 bytes, and ``values`` is ``[i, bytes]`` with the
-names in the block's ``names[i]`` (a block names each set of constraints once). Why msgpack and not
-JSON lines: a float64 is carried as its 8 bytes, so NaN, ±inf and every finite value round-trip
-bit for bit (JSON has no NaN, and orjson writes it as null); and the writer thread shares the GIL
-with the deciding threads, so its encoding must be cheap: raw vectors and positional records cost
-it a few microseconds a record where a map of Python floats cost several times that. The frame
-length makes a torn last frame (SIGKILL in the middle of a write) recognisable as a *truncated
-tail*, the CRC makes a damaged complete frame recognisable as *corrupt* instead of being decoded
-into wrong numbers. :func:`read_log` turns every record into a map of :data:`FIELDS` (plus its
+``columns`` holds every field of :data:`FIELDS`: a scalar field (:data:`SCALARS`, and ``record``)
+as a list of ``n`` values; a vector field (``x``, ``u_des``, ``u``) as ``[lengths, bytes]``, the
+block's vectors concatenated as raw little-endian float64 (length -1: None); ``values`` as
+``[name indices, bytes]``, record i's values being ``len(names[idx[i]])`` float64s of the bytes
+in order (index None: no values). Why msgpack and not JSON lines: a float64 is carried as its 8
+bytes, so NaN, ±inf and every finite value round-trip bit for bit (JSON has no NaN, and orjson
+writes it as null). Why columns: the writer thread shares the GIL with the deciding threads, so its
+CPU per record is taken from them; a column block is built by a few C loops a block (one
+``zip(*records)``, one ``np.concatenate`` or ``struct.pack`` a vector field, one msgpack list a
+column) instead of Python work a record. The frame length makes a torn last frame (SIGKILL in the
+middle of a write) recognisable as a *truncated tail*, the CRC makes a damaged complete frame
+recognisable as *corrupt* instead of being decoded into wrong numbers, and a whole frame whose
+columns disagree (lengths, counts, name indices) is refused as not a block of audit records.
+
+Format 1 (an array a record, :func:`to_wire` / :func:`from_wire`) is still read, no longer written.
+:func:`read_log` turns every record, of either format, into a map of :data:`FIELDS` (plus its
 block's ``instance`` and ``replica``), vectors as lists of floats.
 
 Nothing here holds a thread or a file open: :func:`frame` builds bytes, :func:`read_log` reads one
@@ -26,6 +33,8 @@ file whole.
 
 from __future__ import annotations
 
+import itertools
+import operator
 import struct
 import sys
 import zlib
@@ -35,7 +44,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: column blocks (docs/audit.md, "Format"); 1: record arrays, still read
+READS = (1, 2)
 MAGIC = b"RTAA"
 _FRAME = struct.Struct(">4sII")  # magic, payload length, CRC-32 of the payload
 FRAME_OVERHEAD = _FRAME.size
@@ -52,7 +62,7 @@ KINDS = (DECIDE, RETRY, FAIL_SAFE, WATCHDOG, RESET, REFUSED)
 # The ops a record came from (its "op"): which message was answered.
 OP_FILTER, OP_DESIRED, OP_WATCHDOG, OP_RESET = "filter", "desired", "watchdog", "reset"
 
-# A record on the wire: an array in this order (docs/audit.md, "Format").
+# The fields of a record, in this order (format 1: its wire array; format 2: the columns; docs/audit.md, "Format").
 FIELDS = ("kind", "record", "op", "agent", "seq", "t", "at", "dt", "x", "u_des", "u", "values", "active", "status",
           "fallback", "intervening", "latency_us", "stale", "code", "message")
 VECTORS = ("x", "u_des", "u")
@@ -85,7 +95,7 @@ def f64_list(b: bytes | None) -> list[float] | None:
 
 
 def to_wire(rec: dict, names: dict[tuple, int]) -> list:
-    """A record map as its wire array (``names``: the block's table of constraint-name sets, extended)."""
+    """A record map as its format-1 wire array (``names``: the block's table of constraint-name sets, extended)."""
     out = []
     for f in FIELDS:
         v = rec.get(f)
@@ -98,7 +108,7 @@ def to_wire(rec: dict, names: dict[tuple, int]) -> list:
 
 
 def from_wire(arr: list, names: list, instance=None, replica=None) -> dict:
-    """A wire array as a record map (raises ValueError / IndexError / TypeError when it is not one)."""
+    """A format-1 wire array as a record map (raises ValueError / IndexError / TypeError when it is not one)."""
     if not isinstance(arr, (list, tuple)) or len(arr) != len(FIELDS):
         raise ValueError(f"a record of {len(arr) if isinstance(arr, (list, tuple)) else type(arr).__name__} fields")
     rec = dict(zip(FIELDS, arr))
@@ -112,11 +122,151 @@ def from_wire(arr: list, names: list, instance=None, replica=None) -> dict:
 
 
 def block(records: list[dict], dropped: dict | None = None, instance=None, replica=None) -> dict:
-    """A block payload from record maps (the slow path, for tools and tests; the writer builds its own)."""
-    names: dict[tuple, int] = {}
-    wire = [to_wire(r, names) for r in records]
-    return {"kind": "block", "records": wire, "names": [list(k) for k in names], "instance": instance,
-            "replica": replica, "dropped": dict(dropped or {})}
+    """A block payload (the current format, column-wise) from record maps (the slow path, for tools
+    and tests; the writer hands its queued tuples to :func:`columns` directly)."""
+    tuples = []
+    for r in records:
+        reply = None
+        if any(r.get(f) is not None for f in _REPLY_FIELDS + ("stale",)):
+            reply = {f: r.get(f) for f in _REPLY_FIELDS}
+            reply["stale"] = r.get("stale")
+        tuples.append((r.get("kind"), r.get("op"), r.get("agent"), r.get("seq"), r.get("t"), r.get("x"),
+                       r.get("u_des"), r.get("dt"), reply, r.get("code"), r.get("message"), r.get("at")))
+    return dict(columns(tuples, [r.get("record") for r in records]), kind="block", instance=instance,
+                replica=replica, dropped=dict(dropped or {}))
+
+
+# ---------------------------------------------------------------- format 2: a block as columns
+# The writer's cost is per *record* Python work under the interpreter lock the deciding threads
+# need; a column block moves it into C loops: one zip(*) transposes the queued tuples, one
+# itemgetter map takes the reply fields, one np.concatenate per vector field packs a block's x (or
+# u_des, u) into one float64 buffer, and msgpack packs each column as one list.
+_REPLY_FIELDS = ("u", "values", "active", "status", "fallback", "intervening", "latency_us")
+_reply_fields = operator.itemgetter(*_REPLY_FIELDS)
+_NO_REPLY = (None,) * len(_REPLY_FIELDS)
+SCALARS = ("kind", "op", "agent", "seq", "t", "at", "dt", "active", "status", "fallback", "intervening",
+           "latency_us", "stale", "code", "message")  # a column each: a list, one entry a record
+
+
+def _le(a: np.ndarray) -> bytes:
+    return a.tobytes() if _LITTLE else a.astype("<f8").tobytes()
+
+
+def _floats(flat: list) -> bytes:
+    """Python floats (or anything float() takes) as little-endian float64: one struct call for a block."""
+    return struct.pack(f"<{len(flat)}d", *flat)
+
+
+def _vector_column(col: tuple) -> list:
+    """``[lengths, bytes]``: every record's vector, concatenated as float64; length -1 for None."""
+    try:  # every entry a 1-D vector (the usual block): a few C loops
+        lens = list(map(len, col))
+        if col and type(col[0]) is np.ndarray:  # the request's arrays: one copy
+            data = np.concatenate(col, dtype=np.float64)
+            if data.ndim != 1 or data.size != sum(lens):
+                raise ValueError("not a column of 1-D vectors")
+            return [lens, _le(data)]
+        flat = list(itertools.chain.from_iterable(col))  # the reply's lists of floats (a 0-d array: TypeError)
+        if len(flat) != sum(lens):
+            raise ValueError("not a column of 1-D vectors")
+        return [lens, _floats(flat)]
+    except (TypeError, ValueError, struct.error):  # a None (a refusal, a reset), a 0-d or 2-D array: one by one
+        parts = [f64_bytes(v) for v in col]
+        return [[-1 if b is None else len(b) // 8 for b in parts], b"".join(b for b in parts if b is not None)]
+
+
+def _values_column(col: tuple) -> tuple[list, list]:
+    """(``[name indices, bytes]``, names): each record's values as float64, their names once a block."""
+    try:
+        keys = list(map(tuple, col))  # a dict's keys (TypeError on None)
+        index = {k: i for i, k in enumerate(dict.fromkeys(keys))}
+        data = _floats(list(itertools.chain.from_iterable(map(dict.values, col))))
+        return [list(map(index.__getitem__, keys)), data], [list(k) for k in index]
+    except (TypeError, ValueError, struct.error):  # a record without values (or not a dict): one by one
+        index = {}
+        idx, parts = [], []
+        for v in col:
+            if v is None:
+                idx.append(None)
+                continue
+            idx.append(index.setdefault(tuple(v), len(index)))
+            parts.append(f64_bytes(list(v.values())))
+        return [idx, b"".join(parts)], [list(k) for k in index]
+
+
+def columns(recs: list[tuple], records: list) -> dict:
+    """A format-2 block's ``n``, ``columns`` and ``names`` from queued record tuples
+    (:data:`~rta_service.service.audit.Record` order) and their record numbers."""
+    n = len(recs)
+    if n == 0:
+        cols: dict = {f: [] for f in SCALARS}
+        cols.update({f: [[], b""] for f in VECTORS}, values=[[], b""], record=[])
+        return {"n": 0, "columns": cols, "names": []}
+    kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at = zip(*recs)
+    try:  # every record with a reply (the usual block)
+        u, values, active, status, fallback, intervening, latency = zip(*map(_reply_fields, reply))
+        stale = list(map(dict.get, reply, itertools.repeat("stale")))
+    except TypeError:  # a refusal or a reset among them: no reply
+        u, values, active, status, fallback, intervening, latency = zip(
+            *[_NO_REPLY if r is None else _reply_fields(r) for r in reply])
+        stale = [None if r is None else r.get("stale") for r in reply]
+    vals, names = _values_column(values)
+    cols = {"record": list(records), "kind": kind, "op": op, "agent": agent, "seq": seq, "t": t, "at": at, "dt": dt,
+            "x": _vector_column(x), "u_des": _vector_column(u_des), "u": _vector_column(u), "values": vals,
+            "active": active, "status": status, "fallback": fallback, "intervening": intervening,
+            "latency_us": latency, "stale": stale, "code": code, "message": message}
+    return {"n": n, "columns": cols, "names": names}
+
+
+def _split(lens: list, data: bytes, n: int, what: str) -> list:
+    """The per-record float lists of a ``[lengths, bytes]`` column (ValueError when they disagree)."""
+    if not isinstance(lens, (list, tuple)) or len(lens) != n:
+        raise ValueError(f"column {what!r}: {len(lens) if isinstance(lens, (list, tuple)) else type(lens).__name__} "
+                         f"lengths for {n} records")
+    if not isinstance(data, bytes) or any(type(k) is not int or k < -1 for k in lens):
+        raise ValueError(f"column {what!r}: not [lengths, float64 bytes]")
+    if sum(k for k in lens if k > 0) * 8 != len(data):
+        raise ValueError(f"column {what!r}: lengths for {sum(k for k in lens if k > 0)} floats, {len(data)} bytes")
+    flat = np.frombuffer(data, dtype="<f8").tolist()
+    out, off = [], 0
+    for k in lens:
+        if k < 0:
+            out.append(None)
+        else:
+            out.append(flat[off:off + k])
+            off += k
+    return out
+
+
+def from_columns(blk: dict, instance=None, replica=None) -> list[dict]:
+    """A format-2 block's record maps (raises ValueError / TypeError / IndexError when it is not one)."""
+    n, cols, names = blk.get("n"), blk.get("columns"), blk.get("names") or []
+    if type(n) is not int or n < 0 or not isinstance(cols, dict):
+        raise ValueError("a column block without its record count or columns")
+    missing = [f for f in FIELDS if f not in cols]
+    if missing:
+        raise ValueError(f"a column block without the columns {missing}")
+    out = {}
+    for f in SCALARS + ("record",):
+        if not isinstance(cols[f], (list, tuple)) or len(cols[f]) != n:
+            raise ValueError(f"column {f!r}: {len(cols[f]) if isinstance(cols[f], (list, tuple)) else type(cols[f]).__name__}"
+                             f" entries for {n} records")
+        out[f] = cols[f]
+    for f in VECTORS:
+        lens, data = cols[f]
+        out[f] = _split(lens, data, n, f)
+    idx, data = cols["values"]
+    if not isinstance(idx, (list, tuple)) or len(idx) != n or any(i is not None and type(i) is not int for i in idx):
+        raise ValueError(f"column 'values': not {n} name indices")
+    sets = [None if i is None else names[i] for i in idx]  # IndexError: a name set the block does not hold
+    if any(i is not None and i < 0 for i in idx):
+        raise ValueError("column 'values': a negative name index")
+    flat = _split([-1 if s is None else len(s) for s in sets], data, n, "values")
+    out["values"] = [None if s is None else dict(zip(s, v, strict=True)) for s, v in zip(sets, flat)]
+    recs = [dict(zip(FIELDS, row)) for row in zip(*(out[f] for f in FIELDS))]
+    for r in recs:
+        r["instance"], r["replica"] = instance, replica
+    return recs
 
 
 class AuditFormatError(ValueError):
@@ -193,22 +343,38 @@ def read_log(path: str) -> LogFile:
     header = frames[0]
     if header.get("kind") != "header":
         raise AuditFormatError(f"{path}: the first frame is not a header")
-    if header.get("format") != FORMAT_VERSION:
-        raise AuditFormatError(f"{path}: audit format {header.get('format')!r}; this replay reads {FORMAT_VERSION}")
+    version = header.get("format")
+    if version not in READS:
+        raise AuditFormatError(f"{path}: audit format {version!r}; this replay reads {', '.join(map(str, READS))}")
     log = LogFile(path, header, truncated_at=cut, truncated_bytes=0 if cut is None else len(data) - cut)
     for i, blk in enumerate(frames[1:], 1):
-        if blk.get("kind") != "block" or not isinstance(blk.get("records"), list):
+        if blk.get("kind") != "block" or (version == 1 and not isinstance(blk.get("records"), list)):
             raise AuditFormatError(f"{path}: frame {i} is not a block of records")
-        names = blk.get("names") or []
-        for arr in blk["records"]:
+        if version == 1:
+            recs = _read_v1_block(blk, path, i)
+        else:
             try:
-                rec = from_wire(arr, names, blk.get("instance"), blk.get("replica"))
-            except (ValueError, IndexError, TypeError, struct.error) as exc:
-                raise AuditFormatError(f"{path}: frame {i} holds a record that is not an audit record ({exc}): "
-                                       f"{arr!r:.200}") from None
+                recs = from_columns(blk, blk.get("instance"), blk.get("replica"))
+            except (ValueError, IndexError, TypeError, KeyError) as exc:
+                raise AuditFormatError(f"{path}: frame {i} is not a block of audit records ({exc})") from None
+        for rec in recs:
             if rec["kind"] not in KINDS or type(rec["record"]) is not int:
-                raise AuditFormatError(f"{path}: frame {i} holds a record of unknown kind: {arr!r:.200}")
-            log.records.append(rec)
+                raise AuditFormatError(f"{path}: frame {i} holds a record of unknown kind or number: "
+                                       f"{rec['kind']!r}, {rec['record']!r}")
+        log.records.extend(recs)
         for agent, n in (blk.get("dropped") or {}).items():
             log.dropped[str(agent)] = log.dropped.get(str(agent), 0) + int(n)
     return log
+
+
+def _read_v1_block(blk: dict, path: str, i: int) -> list[dict]:
+    """A format-1 block (an array a record): still read, no longer written."""
+    names = blk.get("names") or []
+    out = []
+    for arr in blk["records"]:
+        try:
+            out.append(from_wire(arr, names, blk.get("instance"), blk.get("replica")))
+        except (ValueError, IndexError, TypeError, struct.error) as exc:
+            raise AuditFormatError(f"{path}: frame {i} holds a record that is not an audit record ({exc}): "
+                                   f"{arr!r:.200}") from None
+    return out
