@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -174,3 +175,48 @@ def test_an_fmu_that_does_not_start_where_placed_is_a_failure_not_a_rollout(tmp_
         prop.close()
     with pytest.raises(FMUPlacementError, match=r"x0 = \[-0.3, 0.2\]"):
         FMUPropagator(path, x0=[-0.3, 0.2])
+
+
+def _oscillator_with_start_parameters(tmp_path):
+    """The Acme oscillator (FMI 2.0) with the tunable parameters ``pos0``, ``vel0`` a vendor adds for the
+    start values: written in Step Mode they are taken (status OK) and change nothing of the running state."""
+    import pathlib
+    import shutil
+
+    from rta_service.fmu import build_fmu
+
+    work = tmp_path / "src"
+    shutil.copytree(pathlib.Path(__file__).resolve().parent / "thirdparty_fmus", work)
+    model = work / "acme_oscillator"
+    md = model / "modelDescription.xml"
+    text = md.read_text()
+    old = "  </ModelVariables>"
+    extra = "".join(f'    <ScalarVariable name="{n}" valueReference="{vr}" causality="parameter" variability="tunable">'
+                    f'<Real start="0"/></ScalarVariable>\n' for n, vr in (("pos0", 12), ("vel0", 13)))
+    md.write_text(text.replace(old, extra + old))
+    c = model / "oscillator.c"
+    text = c.read_text()
+    c.write_text(text.replace("    if (vr == VR_FORCE) { o->force = v; return 0; }\n",
+                              "    if (vr == VR_FORCE) { o->force = v; return 0; }\n"
+                              "    if (vr == 12 || vr == 13) return 0; /* start values: used by nothing */\n")
+                 .replace("    case VR_TIME: *v = o->time; return 0;\n",
+                          "    case VR_TIME: *v = o->time; return 0;\n    case 12: case 13: *v = 0.0; return 0;\n"))
+    return build_fmu(tmp_path / "out", model=str(model), fmi_version="2.0")
+
+
+def test_a_live_setter_the_fmu_ignores_is_a_failure_not_a_rollout(tmp_path):
+    """Defect: the live setters (here the ``<state>0`` tunable parameters the naming rule finds) were
+    written and trusted to re-seed the state: an FMU that takes them without moving rolled out from its
+    live state instead of x0, every step ok."""
+    from rta_service.fmu import FMUPropagator
+
+    prop = FMUPropagator(_oscillator_with_start_parameters(tmp_path))
+    try:
+        assert prop.state_setting == "live" and prop.mode == "rewind"
+        x1 = prop.step(np.array([-0.3, 0.2]), np.zeros(1), 0.05)
+        assert prop.last_ok is False and np.all(np.isnan(x1)), (prop.last_ok, x1)
+        assert "do not place the state" in prop.last_error and "pos0, vel0" in prop.last_error
+        traj = prop.rollout(np.array([-0.3, 0.2]), lambda x, c, p: (jnp.zeros(1), c), None, 3, 0.05)
+        assert traj.ok is False and np.all(np.isnan(traj.xs[1:])), traj.xs
+    finally:
+        prop.close()

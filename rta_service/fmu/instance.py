@@ -156,7 +156,7 @@ class FMUInstance:
         x = self.read_state()
         if x.shape != x0.shape or not np.allclose(x, x0, rtol=PLACE_RTOL, atol=PLACE_ATOL, equal_nan=False):
             raise FMUPlacementError(
-                f"{self.label}: after initialisation from x0 = {x0.tolist()} the FMU's state is {x.tolist()} "
+                f"{self.label}: after placing x0 = {x0.tolist()} the FMU's state is {x.tolist()} "
                 "(every call said OK): its state setters "
                 f"({', '.join(v.name for v in self.model.setters)}) do not place the state; name setters "
                 "that do: state_setters=[...]", self.api.GET)
@@ -179,6 +179,12 @@ class FMUInstance:
         """Write ``x`` to the state setters."""
         self.setter_buf[:] = x
         self.check(self.api.SET, self.f_set(self.comp, self.vr_set, self.nvr_x, self.ps))
+
+    def place_live(self, x) -> None:
+        """Write ``x`` through the live setters (Step Mode) and check that the FMU is there: a setter the
+        FMU takes without re-seeding its state (a tunable start parameter) is a failure, not a placement."""
+        self.write_setters(x)
+        self._check_placed(np.asarray(x, np.float64).reshape(-1))
 
     def set_named(self, values: Mapping[str, float]) -> None:
         """Write ``{name: value}`` (variables of the model description; an array's value flattened row-major)."""

@@ -40,7 +40,8 @@ written, sets that state component. It is found as (first match wins):
 
 A setter is *live* when it can be written in Step Mode (input, or tunable
 parameter; the FMU must then treat the write as a re-seed of the state, as the
-bundled CWH FMU does for ``x0..vz0``), or *init-only* (a fixed parameter or a
+bundled CWH FMU does for ``x0..vz0``; checked: the state is read back after every placement,
+and one that does not take is ``FMUPlacementError``), or *init-only* (a fixed parameter or a
 variable with ``initial="exact"/"approx"``, used as a start value on
 re-initialisation). Outputs of a generic FMU are never writable in Step Mode,
 so its state is placed either through live setters or by re-initialisation:

@@ -80,7 +80,7 @@ from rta_service.propagators import Trajectory
 
 from . import engines
 from . import xla_rollout as _xla
-from .errors import FMUCallError, FMUError, FMUKindError, FMUNonFiniteError, FMUVariableError
+from .errors import FMUCallError, FMUError, FMUKindError, FMUNonFiniteError, FMUPlacementError, FMUVariableError
 from .bindings import FMULog
 from .instance import FMUInstance, NonFiniteStep, finite
 from .model import MODES, describe_variables, live_settable, open_model
@@ -308,7 +308,7 @@ class FMUPropagator:
                 t = self._t
                 if overrides:
                     inst.set_named(overrides)
-                inst.write_setters(x0)
+                inst.place_live(x0)
             else:
                 self._live_dirty = self.mode != "rewind"
                 self._reinit(x0, overrides)
@@ -369,7 +369,7 @@ class FMUPropagator:
             return np.full(self.n, np.nan)
         failed: FMUCallError | None = None  # the first failing call; its message is built after the rewind
         try:
-            inst.write_setters(x)
+            inst.place_live(x)
             inst.step(self._t, nsub, h)
             out = inst.state_buf.copy()
         except FMUCallError as exc:  # NonFiniteStep included: every call said OK, the values are not finite
@@ -384,7 +384,7 @@ class FMUPropagator:
                 self._recover()
             else:
                 inst.free_state(saved)
-        if isinstance(failed, NonFiniteStep):
+        if isinstance(failed, (NonFiniteStep, FMUPlacementError)):  # every call said OK: its own message
             self.last_ok, self.last_error = False, str(failed)
             return np.full(self.n, np.nan)
         if failed is not None:
