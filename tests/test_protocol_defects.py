@@ -571,3 +571,37 @@ def test_each_encoding_and_payload_row_over_zenoh(zservice):
             c.reset("agent2")
         else:
             assert P.parse_error(replies[0].err.payload.to_bytes(), replies[0].err.encoding)[0] == want, row
+
+
+# ====================================================================== a served filter's word is checked
+@pytest.mark.parametrize("bad", [[5.0, 0.0], [0.0, -1.0000001], [float("nan"), 0.0]])
+def test_a_command_outside_the_filters_bounds_is_never_sent(bad):
+    """The host checks every decided command against the agent filter's control bounds (a user's own
+    filter may return anything): out of bounds or non-finite -> the internal-error fail-safe, reported."""
+    host = demo_host()
+    rt = host.agents["agent1"]
+    real = rt.rta.filter
+
+    def lying(x, u_des, dt):
+        r = real(x, u_des, dt)
+        r.u = np.asarray(bad, dtype=np.float64)
+        return r
+
+    rt.rta.filter = lying
+    ok, reply = ask(host, request(1, 1.0))
+    assert ok and reply["status"] == P.STATUS_FAIL_SAFE and reply["fallback"] == P.FALLBACK_INTERNAL, reply
+    lo, hi = rt.rta.system.control_lower, rt.rta.system.control_upper
+    assert np.all(np.asarray(reply["u"]) >= lo) and np.all(np.asarray(reply["u"]) <= hi)
+    rt.rta.filter = real
+    ok, reply = ask(host, request(2, 2.0))
+    assert ok and reply["status"] == "ok"
+
+
+def test_an_agent_named_team_is_refused_at_start_up():
+    from rta_service.service.config import ConfigError
+
+    sc = make_scenario()
+    sc.agents = ["team", *sc.agents[1:]]
+    sc.agent_slices = {("team" if a == "agent1" else a): s for a, s in sc.agent_slices.items()}
+    with pytest.raises(ConfigError, match="may not be named 'team'"):
+        demo_host(sc)

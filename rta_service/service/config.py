@@ -343,6 +343,8 @@ def check_against_scenario(cfg: ServiceConfig, scenario) -> list[str]:
             raise ConfigError(f"agents.deadlines.{a}", f"unknown agent {a!r}")
     if SHARED_PART in known:
         raise ConfigError("scenario", f"an agent may not be named {SHARED_PART!r} (the shared state part's name)")
+    if "team" in known:  # rta/<svc>/team/filter is the team request's key (docs/protocol.md)
+        raise ConfigError("scenario", "an agent may not be named 'team' (rta/<svc>/team/filter is the team request)")
     for a in cfg.part_deadlines:
         if a not in known and a != SHARED_PART:
             raise ConfigError(f"agents.part_deadlines.{a}",

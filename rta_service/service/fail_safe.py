@@ -14,11 +14,27 @@ The desired command is never passed through unchecked.
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
 
 import numpy as np
 
 log = logging.getLogger("rta_service.service")
+
+
+def control_bounds(filt: Any, m: int) -> tuple[list, list]:
+    """The filter's control bounds as two lists of m floats (unbounded: -inf / inf), the form the
+    host checks every decided command against."""
+    system = getattr(filt, "system", None)
+    lo, hi = getattr(system, "control_lower", None), getattr(system, "control_upper", None)
+    lo = np.broadcast_to(np.asarray(-np.inf if lo is None else lo, dtype=np.float64), (m,)).tolist()
+    hi = np.broadcast_to(np.asarray(np.inf if hi is None else hi, dtype=np.float64), (m,)).tolist()
+    return lo, hi
+
+
+def within(u: list, lo: list, hi: list) -> bool:
+    """Every entry finite and within its bounds (a NaN fails every comparison)."""
+    return all(a <= v <= b for v, a, b in zip(u, lo, hi)) and all(map(math.isfinite, u))
 
 
 class FailSafeCommands:

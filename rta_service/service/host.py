@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import math
 import os
 import time
 from typing import Any, Protocol
@@ -52,7 +51,7 @@ from rta_service.service import protocol as P
 from rta_service.service.agent import AgentRuntime, check_time
 from rta_service.service.audit import AuditLog, NullAudit, header_for
 from rta_service.service.config import ServiceConfig, check_against_scenario
-from rta_service.service.fail_safe import FailSafeCommands
+from rta_service.service.fail_safe import FailSafeCommands, control_bounds, within
 from rta_service.service.layout import state_layout
 from rta_service.service.scenario import Scenario, shared_slice, slice_len
 from rta_service.service.streams import StateAssembler, Watchdog
@@ -126,6 +125,7 @@ class ServiceHost:
         self.part_deadlines = {part: cfg.part_deadline(part) for part in self.assembler.parts()}
         self.watchdog = Watchdog(self.assembler, {a: r.deadline for a, r in self.agents.items()},
                                  cfg.watchdog_period, self._on_stale)
+        self._bounds: dict[str, tuple[list, list]] = {}  # agent -> its filter's control bounds (decide)
         self.service_errors = collections.Counter()  # errors not attributable to a served agent
         self._last_desired_seq: dict[str, int] = {}
         self.outlet: Outlet = NullOutlet()
@@ -187,8 +187,12 @@ class ServiceHost:
             result = rt.rta.filter(x, u_des, dt)
             reply = P.result_to_reply(seq, result, 0.0)
             u = reply["u"]
-            if len(u) != self.control_dim or not all(map(math.isfinite, u)):
-                raise RuntimeError(f"filter returned a bad command {reply['u']!r}")
+            bounds = self._bounds.get(rt.name)
+            if bounds is None:  # static per filter: built once
+                bounds = self._bounds[rt.name] = control_bounds(rt.rta, self.control_dim)
+            # a served filter's word is checked, not trusted (a user's own filter, serve --filter)
+            if len(u) != self.control_dim or not within(u, *bounds):
+                raise RuntimeError(f"filter returned a command that is not finite or not within its bounds {u!r}")
         except Exception as exc:  # noqa: BLE001
             if InvalidInputError is not None and isinstance(exc, InvalidInputError):
                 raise P.ProtocolError(P.E_INVALID_INPUT, str(exc)) from None

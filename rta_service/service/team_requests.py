@@ -50,6 +50,7 @@ import numpy as np
 
 from rta_service.service import audit_format as AF
 from rta_service.service import protocol as P
+from rta_service.service.fail_safe import control_bounds
 
 log = logging.getLogger("rta_service.service")
 
@@ -378,7 +379,7 @@ class TeamRequests:
             return False
         bounds = self._bounds.get(rt.name)
         if bounds is None:
-            bounds = self._bounds[rt.name] = _bounds_of(rt.rta, self.host.control_dim)
+            bounds = self._bounds[rt.name] = control_bounds(rt.rta, self.host.control_dim)
         lo, hi = bounds
         return all(a <= v <= b for a, v, b in zip(lo, u, hi))
 
@@ -407,15 +408,6 @@ class TeamRequests:
         rt.latencies.append(lat)
         rt.last_reply = reply
         host._record(AF.DECIDE, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, reply)
-
-
-def _bounds_of(filt: Any, m: int) -> tuple[list, list]:
-    """The filter's control bounds as two lists of m floats (unbounded: -inf / inf)."""
-    system = getattr(filt, "system", None)
-    lo, hi = getattr(system, "control_lower", None), getattr(system, "control_upper", None)
-    lo = np.broadcast_to(np.asarray(-np.inf if lo is None else lo, dtype=np.float64), (m,)).tolist()
-    hi = np.broadcast_to(np.asarray(np.inf if hi is None else hi, dtype=np.float64), (m,)).tolist()
-    return lo, hi
 
 
 def _all_finite(entries: dict, lat: float) -> bool:
