@@ -153,6 +153,9 @@ def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: st
             t1 = time.perf_counter()
             m1 = time.thread_time()
             if mode == "on":  # the round's records written before the round ends: their CPU is this round's
+                # drain now rather than at the flush_ms timer: a wait of up to flush_ms would widen only the
+                # "on" round's process-CPU window, charging it other threads' CPU (the "off" host's, JAX's)
+                h.audit.drain_soon()
                 end = time.monotonic() + 10
                 while h.audit.written < seq["on"] and time.monotonic() < end:  # (not status(): it costs CPU itself)
                     time.sleep(0.002)
@@ -165,11 +168,17 @@ def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: st
     written = hosts["on"].status()["audit"]
     for h in hosts.values():
         h.stop()
-    med = {k: {m: float(np.median(v[m])) for m in v} for k, v in (("wall", wall), ("cpu", cpu))}
+    # the two threads that do the work (the deciding thread and, audit on, the writer): not charged
+    # with the rest of the process (the other host's threads, JAX's pools)
+    threads = {"off": main_cpu["off"], "on": [a + b for a, b in zip(main_cpu["on"], writer_cpu)]}
+    med = {k: {m: float(np.median(v[m])) for m in v} for k, v in (("wall", wall), ("cpu", cpu), ("threads", threads))}
     frac = {k: (med[k]["on"] - med[k]["off"]) / med[k]["off"] for k in med}
     return {"rounds": rounds, "requests_per_round": n,
             "cpu_off_us_per_request": round(med["cpu"]["off"], 2), "cpu_on_us_per_request": round(med["cpu"]["on"], 2),
             "cpu_overhead_fraction": round(frac["cpu"], 4),
+            "threads_off_us_per_request": round(med["threads"]["off"], 2),
+            "threads_on_us_per_request": round(med["threads"]["on"], 2),
+            "threads_overhead_fraction": round(frac["threads"], 4),
             "wall_off_us_per_request": round(med["wall"]["off"], 2), "wall_on_us_per_request": round(med["wall"]["on"], 2),
             "wall_overhead_fraction": round(frac["wall"], 4),
             "cpu_spread_us": {m: [round(float(np.percentile(cpu[m], q)), 1) for q in (25, 75)] for m in cpu},

@@ -132,6 +132,10 @@ class AuditLog:
         if len(q) >= self._flush_records and not self._wake.is_set():  # is_set: a read; set(): a lock and a notify
             self._wake.set()
 
+    def drain_soon(self) -> None:
+        """Wake the writer now (as ``flush_records`` pending would): benches and tests that wait for a write."""
+        self._wake.set()
+
     # ------------------------------------------------------------------ lifecycle
     def bind(self, identity: Callable[[], tuple[Any, Any]]) -> None:
         """Where the writer reads the replica id: ``identity() -> (instance_id, replica)`` (the host's outlet)."""
