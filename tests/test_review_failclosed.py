@@ -220,3 +220,49 @@ def test_a_live_setter_the_fmu_ignores_is_a_failure_not_a_rollout(tmp_path):
         assert traj.ok is False and np.all(np.isnan(traj.xs[1:])), traj.xs
     finally:
         prop.close()
+
+
+# ---------------------------------------------------------------------------------------------- the service's word
+class BackupService(SilentService):
+    """A service whose reply says `intervening: false` but is a fallback with another command (a foreign or
+    buggy service; the library's own never says so): the bridge must send the command, not the original."""
+
+    alive = True
+
+    def decide(self, u_des, dt, wait):
+        from rta_service.service.client import FilterReply
+
+        self.asked += 1
+        u = np.asarray([-1.0, 0.0, 0.0])
+        return FilterReply(seq=self.asked, u=u, intervening=False, active=(), values={}, status="fail_safe",
+                           fallback="backup", latency_us=10.0, raw={})
+
+
+def test_the_original_setpoint_goes_out_only_when_the_service_passed_exactly_it():
+    from rta_mavlink.bridge import PASS_TOLERANCE
+    from rta_service.filters.fail_safe import INTERVENTION_EPS
+
+    assert PASS_TOLERANCE == INTERVENTION_EPS
+    p_off, p_ap = free_udp_port(), free_udp_port()
+    autopilot = Peer(f"udpout:127.0.0.1:{p_ap}", 1, 1, vehicle=True, x0=(-10.0, 10.0, -5.0, 0.0, 0.0, 0.0))
+    offboard = Peer(f"udpin:127.0.0.1:{p_off}", 245, 190)
+    opts = BridgeOptions(offboard=LinkSpec("offboard", f"udpout:127.0.0.1:{p_off}"),
+                         autopilot=LinkSpec("autopilot", f"udpin:127.0.0.1:{p_ap}"), agent="uav1")
+    br = Bridge(opts, decider=BackupService()).start()
+    try:
+        offboard.wait_for(lambda m: m.get_type() == "HEARTBEAT")
+        time.sleep(0.2)
+        since = time.monotonic()
+        for _ in range(5):  # a velocity setpoint: 4 m/s north
+            offboard.send(mavlink.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111000111, 0, 0, 0, 4.0, 0, 0, 0, 0, 0, 0, 0))
+            time.sleep(0.02)
+        time.sleep(0.3)
+        out = [m for m in autopilot.messages(S.LOCAL_TYPE, since=since) if m.type_mask != S.HOLD_MASK]
+        assert out, "nothing reached the autopilot"
+        assert all(m.vx != 4.0 for m in out), "the original setpoint went out although the service fell back"
+        assert br.counters.passed == 0 and br.counters.replaced >= 5
+    finally:
+        br.stop()
+        offboard.close()
+        autopilot.close()

@@ -63,6 +63,9 @@ log = logging.getLogger("rta_mavlink")
 SEVERITY = {"critical": mavlink.MAV_SEVERITY_CRITICAL, "warning": mavlink.MAV_SEVERITY_WARNING,
             "notice": mavlink.MAV_SEVERITY_NOTICE, "info": mavlink.MAV_SEVERITY_INFO}
 STATUSTEXT_LEN = 50
+# |u - u_des| up to which the service "passed" the setpoint: the library's own intervention threshold
+# (rta_service.filters.fail_safe.INTERVENTION_EPS; not imported: that module loads JAX, the bridge does not)
+PASS_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -285,10 +288,14 @@ class Bridge:
         self.counters.service_us.append(reply.latency_us)
         self._note_fallback(reply.fallback if reply.fallback is not None or reply.status == "ok" else reply.status)
         self._note_intervention(bool(reply.intervening), reply.active)
-        if not reply.intervening and forwardable:
-            out_ok = self.autopilot.forward(sp.msg)
+        # the original goes out only when the service passed exactly it: a fallback, a status other than
+        # ok, or a command that differs is sent as the safe message (whatever `intervening` says)
+        passed = (forwardable and not reply.intervening and reply.fallback is None and reply.status == "ok"
+                  and np.linalg.norm(np.asarray(reply.u, np.float64) - np.asarray(u_des, np.float64)) <= PASS_TOLERANCE)
+        out_ok = self.autopilot.forward(sp.msg) if passed else False
+        if passed and out_ok:
             self.counters.passed += 1
-        else:
+        else:  # also when the original could not be forwarded (e.g. a MAVLink 1 frame onto a signed link)
             u = reply.u
             if sp.kind == S.ACCELERATION:
                 out = S.safe_message(sp, S.ACCELERATION, u)
