@@ -176,7 +176,8 @@ def test_an_rtaclient_authenticates_with_its_own_zenoh_config_file(acl_stack):
                   zenoh_config_file=str(CONFIG / "zenoh-bridge.json5"))
     try:
         c.wait_ready(10.0)
-        reply = c.filter("agent1", X, [0.5, 0.0], 0.1, t=time.time())
+        # a fresh client's seq counter starts at 0; the module's other clients already used agent1's seqs
+        reply = c.filter("agent1", X, [0.5, 0.0], 0.1, t=time.time(), seq=time.time_ns() // 1000)
         assert reply.status == "ok" and np.allclose(reply.u, [0.5, 0.0])
     finally:
         c.close()
