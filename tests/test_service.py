@@ -116,18 +116,14 @@ def test_status(asif):
     assert c["requests"] >= 1 and c["latency_us"]["p50"] > 0 and c["latency_us"]["p99"] >= c["latency_us"]["p50"]
 
 
-def test_first_request_is_warm(logdir):
-    """Filters are compiled at start-up: the first request is as fast as the rest."""
-    port = free_port()
-    proc = serve(logdir, port, "--agents", "agent1")
-    try:
-        with RTAClient(connect=[ep(port)], timeout=5.0) as c:
-            c.wait_ready(READY_TIMEOUT)
-            x = SC.initial_state()
-            lats = [c.filter("agent1", x, [0.2, 0.0], SC.dt, t=float(k)).latency_us for k in range(30)]
-        assert lats[0] < max(5000.0, 20 * float(np.median(lats[1:]))), lats[:5]
-    finally:
-        assert proc.stop() == 0
+def test_first_request_is_warm(rta_sidecar):
+    """Filters are compiled at start-up: the first request is as fast as the rest. (Through the
+    project's own pytest plugin: the fixture users get, rta_service/testing/pytest_plugin.py.)"""
+    c = rta_sidecar(scenario=DEMO, args=["--agents", "agent1"])
+    x = SC.initial_state()
+    lats = [c.filter("agent1", x, [0.2, 0.0], SC.dt, t=float(k)).latency_us for k in range(30)]
+    assert lats[0] < max(5000.0, 20 * float(np.median(lats[1:]))), lats[:5]
+    assert rta_sidecar.sidecar.stop() == 0  # a clean exit (the fixture would stop it anyway)
 
 
 # ---------------------------------------------------------------- errors
