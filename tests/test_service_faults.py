@@ -281,7 +281,7 @@ def test_duplicated_and_reordered_desired_messages_publish_one_command_each(flt)
 def test_a_desired_is_filtered_against_the_state_sent_before_it(flt):
     safe = Collector()
     flt.subscribe_safe("agent3", safe)
-    flt.status()
+    before = flt.status()["counters"]["agent3"]
     x = X0.copy()
     n = 150
     for k in range(n):  # agent3's px steps every time: the reply's wall value says which state it saw
@@ -290,9 +290,18 @@ def test_a_desired_is_filtered_against_the_state_sent_before_it(flt):
             flt.publish_state(a, float(k), x[SC.agent_slices[a]], shared=x[SC.shared_slice])
         flt.publish_desired("agent3", [0.1, 0.0], SC.dt, t=float(k), seq=k)
     safe.wait_for(lambda r: r.seq == n - 1, 5.0)
-    seen = {r.seq: r.values.get("wall") for _, r in safe.items if r.fallback is None}
-    stale = [k for k in range(n) if seen.get(k) is None or abs(seen[k] - (SC.p_max - 5.0 - 0.01 * k)) > 1e-9]
-    assert stale == [], f"{len(stale)} of {n} desired commands were filtered against an older state: {stale[:10]}"
+    replies = {r.seq: r for _, r in safe.items}
+    decided = {k: r.values.get("wall") for k, r in replies.items() if r.fallback is None}
+    # the promise: a decision is made on the state sent just before its desired command, never an older one
+    older = [k for k, wall in decided.items() if abs(wall - (SC.p_max - 5.0 - 0.01 * k)) > 1e-9]
+    assert older == [], f"{len(older)} of {n} desired commands were filtered against an older state: {older[:10]}"
+    # the service decided every one of them (a fail-safe nowhere): Zenoh may still drop a safe message of
+    # a 150-message burst on the way (congestion control DROP, docs/protocol.md), so the client's count
+    # is bounded, not exact
+    after = flt.status()["counters"]["agent3"]
+    assert after["requests"] - before["requests"] == n and after["fallbacks"] == before["fallbacks"], (before, after)
+    assert all(replies[k].fallback is None for k in replies if 0 <= k < n)
+    assert len(decided) >= 0.9 * n, {k: "no reply" for k in range(n) if k not in decided}
 
 
 def test_a_refused_desired_does_not_become_the_watchdogs_seq():

@@ -232,8 +232,8 @@ class ZenohTransport:
         stack.callback(self.host.stop)  # the watchdog stops before the session closes
         self.host.attach(self)
         for a in self.host.agent_names:
-            # express: sent at once, not batched with later messages (a control loop waits for it)
-            pub = self._publishers[a] = s.declare_publisher(keys.safe(a), encoding=_JSON, express=True)
+            # not express: express safe messages were dropped in bursts (18 of 150 back-to-back, test_service_faults)
+            pub = self._publishers[a] = s.declare_publisher(keys.safe(a), encoding=_JSON)
             stack.callback(_quietly(pub.undeclare))
         streams: queue.SimpleQueue = queue.SimpleQueue()
         worker = threading.Thread(target=_run_in_order, args=(streams,), name="rta-streams", daemon=True)
