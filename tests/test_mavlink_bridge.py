@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from mavlink_bridge_procs import Peer, bridge, free_udp_port
+from rta_mavlink import setpoints as S
 from rta_mavlink.mavlink_io import mavlink
 from service_procs import Proc, ep, free_port
 
@@ -447,6 +448,33 @@ def test_mavsdk_without_the_bridge_leaves_the_safe_set(tmp_path):
         vehicle.stop()
     margins = _margins(_true_path(tmp_path / "without.csv"))
     assert margins["keep_out"] < -1.0 and margins["fence"] < -1.0, margins  # the same script, unfiltered
+
+
+def test_a_stopped_bridge_leaves_the_vehicle_a_hold_not_its_last_setpoint(tmp_path, service, service_config, parked,
+                                                                          rig):
+    p_off, p_ap = free_udp_port(), free_udp_port()
+    autopilot = Peer(f"udpout:127.0.0.1:{p_ap}", 1, 1, vehicle=True, x0=(15.0, -15.0, -5.0, 0.0, 0.0, 0.0))
+    gcs = Peer(f"udpin:127.0.0.1:{p_off}", 245, 190)
+    br = bridge(tmp_path, f"udpout:127.0.0.1:{p_off}", f"udpin:127.0.0.1:{p_ap}", service, "--agent", "uav1",
+                "--service-config", service_config)
+    try:
+        br.wait_line("rta-mavlink-bridge ready")
+        gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT")
+        with parked.flying("uav1"):
+            for _ in range(15):  # south, away from every boundary: passed as it is
+                gcs.send(velocity(-1.0))
+                time.sleep(0.05)
+            assert [m for m in _setpoints(autopilot, -1) if m.vx == -1.0], [(m.vx, m.vy, m.type_mask) for m in _setpoints(autopilot, -1)]  # the stream reached the autopilot
+            t_stop = time.monotonic()
+            assert br.stop() == 0
+    finally:
+        br.stop()
+        gcs.close()
+        autopilot.close()
+    last = _setpoints(autopilot, -1)[-1]
+    assert (last.vx, last.vy, last.vz, last.type_mask) == (0.0, 0.0, 0.0, S.HOLD_MASK), last
+    assert _setpoints(autopilot, t_stop)  # it came at the stop, not from before
+    assert br.done()["hold_reasons"] == {"bridge_stopped": 1}
 
 
 def test_three_vehicles_commanded_to_collide_keep_separation(tmp_path, service, service_config, parked, rig):

@@ -169,6 +169,13 @@ class Bridge:
         self._stop.set()
         for t in self._threads:
             t.join(5)
+        if self._engaged and self.options.filter_setpoints:
+            # the vehicle would otherwise fly its last safe velocity setpoint until its own offboard timeout
+            # (PX4 0.5 s, ArduPilot 3 s): decided for one period, it is not known to be safe for longer
+            try:
+                self._hold("bridge_stopped", "bridge stopping")
+            except Exception:  # noqa: BLE001 - a closed link at exit; the autopilot's own timeout remains
+                log.warning("the stop hold could not be sent", exc_info=True)
         self.offboard.close()
         self.autopilot.close()
         if self.decider is not None:
