@@ -68,18 +68,22 @@ class ChildProcess:
         env: the child's whole environment (None: this process's).
         merge_stderr: stderr into stdout, and every line also written to the err file (one log).
         error: the exception :meth:`wait_line` raises (tests want AssertionError, tools their own).
-        label: how messages name the process (default: ``argv`` after the interpreter).
+        args: what the caller calls the arguments (kept as ``args``; default ``argv``); messages name them.
+        line_timeout: :meth:`wait_line`'s default timeout, s.
+        tail: how much of the log :meth:`stderr` returns by default, characters.
     """
 
     def __init__(self, argv: list[str], *, err_path: str | None = None, env: dict[str, str] | None = None,
-                 merge_stderr: bool = False, error: type[Exception] = RuntimeError, label: str | None = None):
+                 merge_stderr: bool = False, error: type[Exception] = RuntimeError, args: list[str] | None = None,
+                 line_timeout: float = 120.0, tail: int = 4000):
         self.argv = list(argv)
+        self.args = list(argv) if args is None else args
         self.err_path = err_path
         self.error = error
-        self.label = label or " ".join(self.argv[1:] if self.argv[0] == sys.executable else self.argv)
+        self.line_timeout, self.tail = line_timeout, tail
         self.lines: list[str] = []
         self._cv = threading.Condition()
-        self._err = open(err_path, "w") if err_path else tempfile.TemporaryFile(mode="w+")
+        self._err = open(err_path, "w+") if err_path else tempfile.TemporaryFile(mode="w+")  # w+: pread needs read access
         self._tee = merge_stderr
         self.p = subprocess.Popen(self.argv, stdout=subprocess.PIPE,
                                   stderr=subprocess.STDOUT if merge_stderr else self._err,
@@ -110,9 +114,10 @@ class ChildProcess:
     def returncode(self) -> int | None:
         return self.p.poll()
 
-    def wait_line(self, prefix: str, timeout: float) -> str:
+    def wait_line(self, prefix: str, timeout: float | None = None) -> str:
         """The first stdout line that starts with ``prefix``; raises ``error`` (with the log's tail) when the
-        process has ended without printing it, or after ``timeout`` seconds."""
+        process has ended without printing it, or after ``timeout`` seconds (default ``line_timeout``)."""
+        timeout = self.line_timeout if timeout is None else timeout
         end = time.monotonic() + timeout
         with self._cv:
             while True:
@@ -120,15 +125,25 @@ class ChildProcess:
                     if line.startswith(prefix):
                         return line
                 if self.p.poll() is not None and not self._reader.is_alive():
-                    raise self.error(f"{self.label} exited with status {self.p.returncode} before a {prefix!r} "
+                    raise self.error(f"{self.args} exited with status {self.p.returncode} before a {prefix!r} "
                                      f"line; its log:\n{self.stderr()}")
                 left = end - time.monotonic()
                 if left <= 0:
-                    raise self.error(f"{self.label}: no {prefix!r} line within {timeout} s; its log:\n{self.stderr()}")
+                    raise self.error(f"{self.args}: no {prefix!r} line within {timeout} s; its log:\n{self.stderr()}")
                 self._cv.wait(min(left, 0.2))
 
-    def stderr(self, tail: int = 4000) -> str:
-        """The last ``tail`` characters of the err file (the whole log with ``merge_stderr``)."""
+    def wait_ready(self, prefix: str, timeout: float | None = None) -> str:
+        """:meth:`wait_line`, and the process stopped when the line does not come (nothing is left running)."""
+        try:
+            return self.wait_line(prefix, timeout)
+        except BaseException:
+            self.stop()
+            raise
+
+    def stderr(self, tail: int | None = None) -> str:
+        """The last ``tail`` characters (default: the ``tail`` given) of the err file (the whole log with
+        ``merge_stderr``)."""
+        tail = self.tail if tail is None else tail
         try:
             if not self._err.closed:
                 self._err.flush()

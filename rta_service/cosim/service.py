@@ -11,25 +11,19 @@ from __future__ import annotations
 
 import atexit
 import os
-import signal
 import socket
 import subprocess
-import sys
-import tempfile
-import threading
 import time
 import weakref
+
+from rta_service_testing.child_process import ChildProcess, free_tcp_port, python_env, python_module
 
 READY_TIMEOUT = 120.0
 
 _LIVE: "weakref.WeakSet[ServiceProcess]" = weakref.WeakSet()
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+free_port = free_tcp_port  # a TCP port on 127.0.0.1 that was free a moment ago
 
 
 def endpoint(port: int, host: str = "127.0.0.1") -> str:
@@ -77,109 +71,71 @@ class ServiceProcess:
             self.args += ["--filter-kind", filter_kind]
         self.args += list(extra or [])
         self.ready_timeout = float(ready_timeout)
-        self.proc: subprocess.Popen | None = None
+        self.child: ChildProcess | None = None
         self.ready_line: str | None = None
         self.startup_s: float | None = None
-        self._lines: list[str] = []
-        self._cv = threading.Condition()
-        self._err = tempfile.TemporaryFile(mode="w+")
-        self._reader: threading.Thread | None = None
         self._t0 = time.perf_counter()
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> "ServiceProcess":
         """Launch and wait for ``READY`` (stops the process if it never gets there)."""
-        if self.proc is None:
+        if self.child is None:
             self.launch()
         return self.wait_ready()
 
     def launch(self) -> "ServiceProcess":
         """Start the process without waiting (do other work, then :meth:`wait_ready`)."""
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        env.setdefault("JAX_PLATFORMS", "cpu")
+        extra = {}
         cache = jax_cache_dir()
         if cache is not None:  # the agents' filters compile the same programs: later ones (and later runs) hit the cache
-            env.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
-            env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+            extra = {"JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.2"}
+            extra = {k: v for k, v in extra.items() if k not in os.environ}  # the caller's own settings win
         self._t0 = time.perf_counter()
-        self.proc = subprocess.Popen([sys.executable, "-m", "rta_service.cli", *self.args], stdout=subprocess.PIPE,
-                                     stderr=self._err, stdin=subprocess.DEVNULL, text=True, env=env)
+        self.child = ChildProcess(python_module("rta_service.cli", *self.args), args=self.args, env=python_env(extra),
+                                  error=ServiceError, line_timeout=self.ready_timeout)
         _LIVE.add(self)
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
         return self
 
     def wait_ready(self) -> "ServiceProcess":
         if self.ready_line is not None:
             return self
-        try:
-            self.ready_line = self.wait_line("READY", self.ready_timeout)
-        except BaseException:
-            self.stop()
-            raise
+        if self.child is None:
+            raise ServiceError("the service was not launched")
+        self.ready_line = self.child.wait_ready("READY", self.ready_timeout)  # stopped if it never gets there
         self.startup_s = time.perf_counter() - self._t0
         return self
 
-    def _read(self):
-        assert self.proc is not None and self.proc.stdout is not None
-        for line in self.proc.stdout:
-            with self._cv:
-                self._lines.append(line.rstrip("\n"))
-                self._cv.notify_all()
-        with self._cv:
-            self._cv.notify_all()
-
     def wait_line(self, prefix: str, timeout: float) -> str:
-        end = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                for line in self._lines:
-                    if line.startswith(prefix):
-                        return line
-                if self.proc is not None and self.proc.poll() is not None and not (self._reader and self._reader.is_alive()):
-                    raise ServiceError(f"the service exited with status {self.proc.returncode} before {prefix!r}:\n{self.stderr()}")
-                left = end - time.monotonic()
-                if left <= 0:
-                    raise ServiceError(f"the service printed no {prefix!r} line within {timeout:.0f} s:\n{self.stderr()}")
-                self._cv.wait(min(left, 0.2))
+        """The first stdout line starting with ``prefix``; ServiceError (with the log) when it does not come."""
+        if self.child is None:
+            raise ServiceError("the service was not launched")
+        return self.child.wait_line(prefix, timeout)
+
+    @property
+    def proc(self) -> subprocess.Popen | None:
+        return None if self.child is None else self.child.p
 
     @property
     def running(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
+        return self.child is not None and self.child.running
 
     @property
     def returncode(self) -> int | None:
-        return None if self.proc is None else self.proc.returncode
+        return None if self.child is None else self.child.returncode
 
     def stderr(self, tail: int = 4000) -> str:
-        try:
-            self._err.flush()
-            self._err.seek(0)
-            return self._err.read()[-tail:]
-        except (ValueError, OSError):
-            return ""
+        return "" if self.child is None else self.child.stderr(tail)
 
     def stop(self, timeout: float = 15.0) -> int | None:
         """SIGTERM, wait, SIGKILL if it hangs. Idempotent; returns the exit status."""
-        p = self.proc
-        if p is None:
+        if self.child is None:
             return None
-        if p.poll() is None:
-            try:
-                p.send_signal(signal.SIGTERM)
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(10)
-            except (ProcessLookupError, OSError):
-                pass
-        if self._reader is not None:
-            self._reader.join(2)
+        rc = self.child.stop(timeout=timeout)
         _LIVE.discard(self)
-        return p.returncode
+        return rc
 
     def __enter__(self) -> "ServiceProcess":
-        return self.start() if self.proc is None else self
+        return self.start() if self.child is None else self
 
     def __exit__(self, *exc) -> bool:
         self.stop()
