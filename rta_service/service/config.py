@@ -7,6 +7,8 @@ Every key is checked at start-up; an error names the offending key, e.g.
     name = "rta"                 # key prefix rta/<name>/...
     warmup = true
     watchdog_period = 0.01       # s; how often stale agents are checked
+    spin_us = 0                  # µs the deciding thread busy-polls for the next request (0: off;
+                                 # 1500 for a 1 kHz loop: faster, about a core busy while it runs)
 
     [scenario]
     name = "inspection"          # a zoo name, or
@@ -93,6 +95,9 @@ class ZenohSettings:
     config_file: str | None = None  # a Zenoh json5 config file: the base the keys above are set over
 
 
+# [service] spin_us: the deciding thread's busy-poll window (spin_wait.py); bounded so that a
+# mistyped value cannot keep a core busy for long after the last request
+SPIN_US_RANGE = (0, 100_000)
 AUDIT_MAX_BYTES_RANGE = (4096, 2**40)  # bytes per audit file
 AUDIT_KEEP_RANGE = (1, 10_000)  # audit files kept in all, the current one included
 AUDIT_FLUSH_RECORDS_RANGE = (1, 65_536)  # records per block
@@ -131,6 +136,7 @@ class ServiceConfig:
     fail_safe: str = "scenario"
     warmup: bool = True
     watchdog_period: float = 0.01
+    spin_us: int = 0  # the deciding thread busy-polls this long for the next request (0: it blocks)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     audit: AuditSettings = field(default_factory=AuditSettings)
 
@@ -145,7 +151,7 @@ class ServiceConfig:
 
 
 _SECTIONS = {
-    "service": {"name", "warmup", "watchdog_period"},
+    "service": {"name", "warmup", "watchdog_period", "spin_us"},
     "scenario": {"name", "factory", "options"},
     "filter": {"kind", "options", "factory"},
     "agents": {"names", "deadline", "deadlines", "part_deadlines"},
@@ -205,6 +211,11 @@ def check_lease_ms(key: str, v) -> int:
     return _int_in(key, v, LEASE_MS_RANGE, " (milliseconds)")
 
 
+def check_spin_us(key: str, v) -> int:
+    """The deciding thread's busy-poll window in µs: an integer in :data:`SPIN_US_RANGE` (0: off)."""
+    return _int_in(key, v, SPIN_US_RANGE, " (microseconds; 0: off)")
+
+
 def check_keep_alive(key: str, v) -> int:
     """Keep-alive messages per lease: an integer in :data:`KEEP_ALIVE_RANGE`."""
     return _int_in(key, v, KEEP_ALIVE_RANGE, " (keep-alive messages per lease)")
@@ -229,6 +240,8 @@ def from_dict(data: dict[str, Any], base: ServiceConfig | None = None) -> Servic
         cfg.warmup = s["warmup"]
     if "watchdog_period" in s:
         cfg.watchdog_period = _pos("service.watchdog_period", s["watchdog_period"])
+    if "spin_us" in s:
+        cfg.spin_us = check_spin_us("service.spin_us", s["spin_us"])
     sc = data.get("scenario", {})
     if "name" in sc and "factory" in sc:
         raise ConfigError("scenario.factory", "give either scenario.name or scenario.factory, not both")

@@ -48,6 +48,7 @@ from rta_service.service.config import ZenohSettings, zenoh_config
 from rta_service.service.host import ServiceHost
 from rta_service.service.keyexpr import ANY_AGENT, ServiceKeys, agent_of, is_team, is_wildcard, reset_agents
 from rta_service.service.replica import SETTLE_S, ReplicaElection
+from rta_service.service.spin_wait import STOP, enqueue, run_in_order
 
 log = logging.getLogger("rta_service.service")
 
@@ -60,18 +61,12 @@ def _encoding_name(encoding: Any) -> str | None:
 
 
 def _ordered(stream: "queue.SimpleQueue", handle: Callable[[Any], None]):
-    """A subscriber callback that only enqueues, run on Zenoh's own receiving thread
-    (``indirect=False``), so samples of every stream subscriber keep their arrival order in one
-    queue: a desired sent right after a state is handled after that state. With zenoh-python's
-    default (indirect) callbacks each subscriber has its own thread and that order is lost."""
-    return zenoh.handlers.Callback(lambda sample: stream.put((handle, sample)), indirect=False)
-
-
-def _run_in_order(stream: "queue.SimpleQueue") -> None:
-    """The one stream worker: handles the queued samples in arrival order until ``None``."""
-    while (item := stream.get()) is not None:
-        handle, sample = item
-        handle(sample)  # the handlers catch everything themselves (no exception leaves a callback)
+    """A callback that only enqueues, run on Zenoh's own receiving thread (``indirect=False``), so
+    samples of every stream subscriber keep their arrival order in one queue: a desired sent right
+    after a state is handled after that state. With zenoh-python's default (indirect) callbacks each
+    subscriber has its own thread and that order is lost. With ``[service] spin_us`` the filter and
+    team queries go to the same queue (one hot deciding thread, :mod:`~rta_service.service.spin_wait`)."""
+    return zenoh.handlers.Callback(enqueue(stream, handle), indirect=False)
 
 
 def _quietly(undeclare: Callable[[], Any]) -> Callable[[], None]:
@@ -92,6 +87,8 @@ class ZenohTransport:
         self.keys = keys
         self.settings = settings
         self.settle_s = settle_s
+        # [service] spin_us: how long the deciding thread busy-polls for the next request (0: it blocks)
+        self.spin_s = host.cfg.spin_us * 1e-6
         self.session: zenoh.Session | None = None
         self._publishers: dict[str, Any] = {}
         self._encodings = {e: zenoh.Encoding(e) for e in P.ENCODINGS}  # built once, not per reply
@@ -236,13 +233,16 @@ class ZenohTransport:
             pub = self._publishers[a] = s.declare_publisher(keys.safe(a), encoding=_JSON)
             stack.callback(_quietly(pub.undeclare))
         streams: queue.SimpleQueue = queue.SimpleQueue()
-        worker = threading.Thread(target=_run_in_order, args=(streams,), name="rta-streams", daemon=True)
+        worker = threading.Thread(target=run_in_order, args=(streams, self.spin_s), name="rta-streams", daemon=True)
         worker.start()
         stack.callback(worker.join, 5.0)  # after the subscribers are undeclared (the stack unwinds in reverse)
-        stack.callback(streams.put, None)
+        stack.callback(streams.put, STOP)
+        # spin_us: the decisions on the one hot worker; else on zenoh-python's own callback threads
+        on_filter, on_team = ((_ordered(streams, self._on_filter), _ordered(streams, self._on_team_filter))
+                              if self.spin_s > 0 else (self._on_filter, self._on_team_filter))
         for entity in (
-            s.declare_queryable(keys.filter(ANY_AGENT), self._on_filter),
-            s.declare_queryable(keys.team_filter, self._on_team_filter),
+            s.declare_queryable(keys.filter(ANY_AGENT), on_filter),
+            s.declare_queryable(keys.team_filter, on_team),
             s.declare_queryable(keys.status, self._on_status),
             s.declare_queryable(keys.reset, self._on_reset),
             s.declare_queryable(keys.agent_reset(ANY_AGENT), self._on_reset),
