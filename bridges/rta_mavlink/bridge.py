@@ -24,10 +24,10 @@ acceleration bounds. So a velocity setpoint's desired acceleration is
 velocity setpoint is ``v + a_safe / k_v`` (which the autopilot's tracking turns
 into ``a_safe``). An acceleration setpoint is filtered as it is. A position
 setpoint asks for the velocity ``position_gain · (p_target − p)`` (at most
-``speed``); it is forwarded as it is only when its target and the straight path
-to it lie inside the static safe set (:func:`path_check`) and the service does
-not move that velocity; otherwise it is **replaced by the filtered velocity
-toward it**.
+``speed``) and is always **replaced by the filtered velocity toward it** (never
+forwarded as it is: the autopilot's own position controller would fly it at its
+own speed, not the velocity the service decided). Commands and mode changes
+pass only as :mod:`rta_mavlink.commands` allows (refused: ``COMMAND_ACK`` DENIED).
 
 Fail-safes (each a *hold*: zero-velocity ``SET_POSITION_TARGET_LOCAL_NED``
 streamed at ``rate`` Hz, and a ``STATUSTEXT``): no decision within
@@ -53,6 +53,7 @@ from typing import Callable
 
 import numpy as np
 
+from rta_mavlink import commands as C
 from rta_mavlink import setpoints as S
 from rta_mavlink.decider import NoDecision
 from rta_mavlink.mavlink_io import Link, LinkSpec, mavlink
@@ -116,7 +117,7 @@ class Counters:
 class Bridge:
     """The proxy; ``decider`` is a :class:`~rta_mavlink.decider.ServiceDecider` (or None with
     ``filter_setpoints=False``); ``path_check(p0, p1)`` returns None when the segment lies in the static
-    safe set, else why not (None: no check, every position setpoint is replaced)."""
+    safe set, else why not (the take-off check of :mod:`rta_mavlink.commands`; None: every take-off is refused)."""
 
     def __init__(self, options: BridgeOptions, decider=None,
                  path_check: Callable[[np.ndarray, np.ndarray], str | None] | None = None):
@@ -214,6 +215,8 @@ class Bridge:
             if msg is not None:
                 if self.options.filter_setpoints and msg.get_type() in S.FILTERED_TYPES:
                     self._on_setpoint(msg, time.perf_counter())
+                elif self.options.filter_setpoints and msg.get_type() in C.POLICED_TYPES:
+                    self._on_command(msg)
                 elif self.autopilot.forward(msg):
                     self.counters.forwarded["offboard->autopilot"] += 1
             now = time.monotonic()
@@ -230,11 +233,8 @@ class Bridge:
             self._last_target = (target, getattr(msg, "target_component", 0) or 1)
         x = self.state.fresh_state()
         try:
-            vehicle = self.state.system
-            if target and vehicle is not None and target != vehicle:
-                # decided against this vehicle's state, it would fly another vehicle unchecked
-                raise S.SetpointRefused("wrong_target", f"{msg.get_type()} is addressed to system {target}; this "
-                                                        f"bridge filters for system {vehicle} only")
+            # decided against this vehicle's state: another system's (or a broadcast to several) would fly unchecked
+            msg = S.addressed(msg, self.state.system, self.state.foreign > 0)
             sp = S.parse(msg, x[:3] if x is not None else np.zeros(3), self.state.fresh_yaw(), self.state.home,
                          self.options.limits)
         except S.SetpointRefused as exc:
@@ -244,6 +244,26 @@ class Bridge:
             return
         self._latest, self._latest_at = sp, time.monotonic()
         self._decide(sp, t_in)
+
+    def _on_command(self, msg):
+        """A command (or mode change) forwarded only if the policy passes it (rta_mavlink.commands); refused:
+        COMMAND_ACK DENIED to the sender, a STATUSTEXT, nothing to the autopilot."""
+        hb = self.state.heartbeat
+        vehicle = C.Vehicle(self.state.system, hb.autopilot if hb is not None else None, self.state.foreign > 0,
+                            None if (x := self.state.fresh_state()) is None else x[:3], self.state.home,
+                            self.path_check, int(self.options.scenario_options.get("n_vehicles", 1)))
+        try:
+            C.check(msg, vehicle)
+        except C.CommandRefused as exc:
+            self.counters.refused[exc.reason] += 1
+            what = C.command_name(msg.command) if msg.get_type() in C.COMMAND_TYPES else msg.get_type()
+            self._text("warning", f"RTA refused {what.removeprefix('MAV_CMD_')}: {exc.reason}")
+            if msg.get_type() in C.COMMAND_TYPES:
+                sysid, compid = self._target()
+                self.offboard.send_message(C.denied_ack(msg), sysid, compid, self._text_seq)
+            return
+        if self.autopilot.forward(msg):
+            self.counters.forwarded["offboard->autopilot"] += 1
 
     def _tick(self, now: float):
         """Keep the autopilot's stream: the latest setpoint decided again, or the hold."""
@@ -273,8 +293,9 @@ class Bridge:
         norm = float(np.linalg.norm(toward))
         if norm > o.speed:
             toward *= o.speed / norm
-        path_ok = self.path_check is not None and self.path_check(x[:3], sp.vector) is None
-        return np.clip(o.k_v * (toward - v), lo, hi), path_ok
+        # never forwarded as it is: the autopilot's own position controller would fly it at its own speed and
+        # gain (PX4 MPC_XY_VEL_MAX 12 m/s), not the velocity the service decided; the filtered velocity goes
+        return np.clip(o.k_v * (toward - v), lo, hi), False
 
     def _decide(self, sp: S.Setpoint, t_in: float):
         x = self.state.fresh_state()

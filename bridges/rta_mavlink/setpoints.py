@@ -34,8 +34,14 @@ Frames (``coordinate_frame``), as ArduPilot and PX4 read them:
 
 The safe setpoint is a message of the same type, frame and ``type_mask`` with only
 the filtered vector changed (converted back into the original frame); every other
-field is the original's. A position setpoint that is replaced becomes a velocity
-setpoint (``type_mask``: position ignored, velocity used; yaw bits kept).
+field is the original's. A position setpoint is always replaced and becomes a velocity
+setpoint (``type_mask``: position ignored, velocity used; yaw bits kept): forwarded as
+it is, the autopilot's own position controller would fly it at its own speed.
+
+Addressing (:func:`addressed`): a setpoint is decided against this vehicle's state, so
+one for another system is refused (``wrong_target``), and a broadcast (``target_system``
+0) is refused when the autopilot link has several vehicles (``broadcast``) and otherwise
+goes out addressed to this vehicle.
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rta_mavlink.mavlink_io import mavlink
+from rta_mavlink.mavlink_io import encode_payload, frame, mavlink
 
 POS_BITS = 0b000000111
 VEL_BITS = 0b000111000
@@ -240,6 +246,36 @@ def safe_message(sp: Setpoint, kind: str, vec_ned: np.ndarray):
     if sp.kind == POSITION:  # replaced: position ignored, velocity used; the yaw bits are the original's
         mask = (mask | POS_BITS | ACC_BITS) & ~VEL_BITS
     return _copy(sp.msg, type_mask=mask, vx=float(v[0]), vy=float(v[1]), vz=float(v[2]))
+
+
+def addressed(msg, vehicle: int | None, others: bool):
+    """``msg`` (a setpoint) as it may go to this vehicle, or refused: a setpoint is decided against **this**
+    vehicle's state, so it must reach this vehicle only.
+
+    * ``target_system`` this vehicle's (``vehicle``), or no vehicle heard yet (then no state is fresh and the
+      bridge holds anyway): ``msg`` itself;
+    * ``0`` (broadcast, which every vehicle on the autopilot link would fly): refused (``broadcast``) when
+      ``others`` (another vehicle has been heard on that link); otherwise the same setpoint **addressed to
+      this vehicle** (same header, payload and component; only ``target_system`` changed), so a vehicle
+      that joins the link later never flies it;
+    * another system: refused (``wrong_target``)."""
+    if "target_system" not in msg.get_fieldnames():
+        return msg  # MANUAL_CONTROL (its field is ``target``): refused by :func:`parse` whatever its address
+    target = int(msg.target_system)
+    if vehicle is None or target == vehicle:
+        return msg
+    if target != 0:
+        raise SetpointRefused("wrong_target", f"{msg.get_type()} is addressed to system {target}; this bridge "
+                                              f"filters for system {vehicle} only")
+    if others:
+        raise SetpointRefused("broadcast", f"{msg.get_type()} is addressed to every system (0) and the autopilot "
+                                           f"link has several vehicles: address it to system {vehicle}")
+    out = _copy(msg, target_system=int(vehicle))
+    payload = encode_payload(out)  # packing sets the header: the sender's is put back after
+    hdr = msg.get_header()
+    out._header = hdr  # as it arrived (sequence, sender), so it is forwarded with its sender's header
+    out._msgbuf = bytearray(frame(type(msg).id, hdr.seq, hdr.srcSystem, hdr.srcComponent, payload, type(msg).crc_extra))
+    return out
 
 
 def hold_message(target_system: int, target_component: int, time_boot_ms: int = 0):

@@ -8,7 +8,10 @@
 A value older than its timeout is *stale*: :meth:`VehicleState.fresh_state` and
 :meth:`~VehicleState.fresh_yaw` return None then, and the bridge holds. Times
 are this process's monotonic clock (the vehicle's boot time is not trusted to
-be monotonic across reboots).
+be monotonic across reboots); a ``LOCAL_POSITION_NED`` or ``ATTITUDE`` is also judged
+by its ``time_boot_ms`` (:mod:`rta_mavlink.sample_clock`): one not newer than the
+newest taken (a duplicate, overtaken, replayed) is ignored, and one that came late
+is taken as old as it is.
 
 One vehicle only: the first autopilot ``HEARTBEAT`` or state message pins the
 vehicle's **system id**; state, attitude, heartbeat and home from any other
@@ -26,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rta_mavlink.mavlink_io import mavlink
+from rta_mavlink.sample_clock import SampleClock
 from rta_mavlink.setpoints import Home
 
 ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED
@@ -38,6 +42,7 @@ class Heartbeat:
     base_mode: int
     custom_mode: int
     system_status: int
+    autopilot: int = 0  # MAV_AUTOPILOT_*: the command policy reads mode numbers by it (rta_mavlink.commands)
 
     @property
     def armed(self) -> bool:
@@ -68,6 +73,9 @@ class VehicleState:
         self.updates = 0
         self.system: int | None = None  # the vehicle's system id, pinned by the first message about it
         self.foreign = 0  # messages about another system, ignored
+        # judged by the vehicle's time_boot_ms too: a duplicate, overtaken or late sample is not fresh state
+        self.position_clock = SampleClock(restart_gap=max(1.0, 5 * self.state_timeout), confirm=self.state_timeout)
+        self.attitude_clock = SampleClock(restart_gap=max(1.0, 5 * self.attitude_timeout), confirm=self.attitude_timeout)
 
     def observe(self, msg) -> bool:
         """Take what ``msg`` says about the vehicle; True when it was a new ``LOCAL_POSITION_NED``."""
@@ -85,17 +93,21 @@ class VehicleState:
             x = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz], dtype=np.float64)
             if not np.all(np.isfinite(x)):
                 return False  # a non-finite state is no state: it ages until a good one arrives
+            at = self.position_clock.take(msg.time_boot_ms, now)
+            if at is None:
+                return False  # not newer than the state held: that one stays, with its own age
             with self._lock:
-                self._x, self._x_at = x, now
+                self._x, self._x_at = x, at
                 self.updates += 1
             return True
         if kind == "ATTITUDE":
-            if math.isfinite(msg.yaw):
+            at = self.attitude_clock.take(msg.time_boot_ms, now) if math.isfinite(msg.yaw) else None
+            if at is not None:
                 with self._lock:
-                    self._yaw, self._yaw_at = float(msg.yaw), now
+                    self._yaw, self._yaw_at = float(msg.yaw), at
         elif kind == "HEARTBEAT":
             self.heartbeat = Heartbeat(msg.get_srcSystem(), msg.get_srcComponent(), msg.base_mode,
-                                       msg.custom_mode, msg.system_status)
+                                       msg.custom_mode, msg.system_status, msg.autopilot)
         elif kind == "HOME_POSITION":
             vals = (msg.latitude, msg.longitude, msg.altitude, msg.x, msg.y, msg.z)
             if all(math.isfinite(v) for v in vals):
