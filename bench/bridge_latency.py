@@ -13,7 +13,10 @@ scenario, started here as a subprocess) and one that only forwards
 
 Prints one JSON object: p50/p99/max (ms) of each run, the added p50/p99
 (filtered − baseline), the target (p50 ≤ 1 ms added) and whether it was met,
-the bridge-internal in→out times, and the machine's load average.
+the bridge-internal in→out times, of which the decider's round trip (desired put →
+reply in hand: both Zenoh hops and the service) and inside the service (its
+``latency_us``), and the machine's load average. ``--spin-us N``: the decider
+busy-waits up to N µs for each reply before it blocks (``ServiceDecider(spin_s=)``).
 """
 
 from __future__ import annotations
@@ -83,14 +86,14 @@ class Autopilot:
         self.conn.close()
 
 
-def run_round(filtered: bool, endpoint: str | None, count: int, rate: float, first_id: int) -> dict:
+def run_round(filtered: bool, endpoint: str | None, count: int, rate: float, first_id: int, spin_s: float = 0.0) -> dict:
     p_off, p_ap = free_udp_port(), free_udp_port()
     autopilot = Autopilot(p_ap)
     sender = mavutil.mavlink_connection(f"udpin:127.0.0.1:{p_off}", source_system=245, source_component=190)
     opts = BridgeOptions(offboard=LinkSpec("offboard", f"udpout:127.0.0.1:{p_off}"),
                          autopilot=LinkSpec("autopilot", f"udpin:127.0.0.1:{p_ap}"), agent="uav1",
                          connect=(endpoint,) if endpoint else (), filter_setpoints=filtered, rate=rate)
-    decider = ServiceDecider("uav1", [endpoint]) if filtered else None
+    decider = ServiceDecider("uav1", [endpoint], spin_s=spin_s) if filtered else None
     bridge = Bridge(opts, decider).start()
     sent: dict[int, float] = {}
     try:
@@ -118,6 +121,7 @@ def run_round(filtered: bool, endpoint: str | None, count: int, rate: float, fir
     internal = np.array(bridge.counters.latency_us) / 1e3
     return {"lat_ms": lat, "lost": len(sent) - len(lat), "internal_ms": internal,
             "service_ms": np.array(bridge.counters.service_us) / 1e3,
+            "round_trip_ms": np.array(decider.round_trip_us if decider else []) / 1e3,
             "interventions": bridge.counters.interventions, "holds": bridge.counters.holds}
 
 
@@ -133,6 +137,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=4, help="rounds of each kind, alternated (default 4)")
     ap.add_argument("--count", type=int, default=500, help="setpoints per round (default 500)")
     ap.add_argument("--rate", type=float, default=50.0, help="setpoints per second (default 50)")
+    ap.add_argument("--spin-us", type=int, default=0,
+                    help="the decider's busy wait for each reply before it blocks, µs (default 0: it blocks at once)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="rta-bridge-bench-") as tmp:
         cfg = os.path.join(tmp, "svc.toml")
@@ -141,15 +147,17 @@ def main(argv=None) -> int:
         service, endpoint = start_service(cfg, tmp)
         try:
             runs = {"pass_through": [], "filtered": []}
-            internal, service_ms, lost, holds = [], [], 0, 0
+            internal, service_ms, round_trip, lost, holds = [], [], [], 0, 0
             for r in range(args.rounds):
                 for kind in ("pass_through", "filtered"):
-                    out = run_round(kind == "filtered", endpoint, args.count, args.rate, (2 * r + (kind == "filtered")) * args.count)
+                    out = run_round(kind == "filtered", endpoint, args.count, args.rate,
+                                    (2 * r + (kind == "filtered")) * args.count, args.spin_us * 1e-6)
                     runs[kind].append(out["lat_ms"])
                     lost += out["lost"]
                     if kind == "filtered":
                         internal.append(out["internal_ms"])
                         service_ms.append(out["service_ms"])
+                        round_trip.append(out["round_trip_ms"])
                         holds += out["holds"]
         finally:
             service.stop()
@@ -162,6 +170,8 @@ def main(argv=None) -> int:
         "target_added_p50_ms": TARGET_ADDED_P50_MS, "meets_target": added_p50 <= TARGET_ADDED_P50_MS,
         "bridge_internal": stats(np.concatenate(internal)) if internal else {"n": 0},
         "inside_service": stats(np.concatenate(service_ms)) if service_ms else {"n": 0},
+        "decider_round_trip": stats(np.concatenate(round_trip)) if round_trip else {"n": 0},
+        "spin_us": args.spin_us,
         "lost": lost, "holds": holds, "loadavg": list(os.getloadavg()), "cpus": os.cpu_count(),
     }
     print(json.dumps(result, indent=2))
