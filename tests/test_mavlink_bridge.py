@@ -35,7 +35,10 @@ alt_max = 15.0
 keep_outs = [[8.0, 0.0, 2.0]]
 speed_max = 5.0
 separation = 2.0
+margin = 0.3
 """
+# margin: what a deployment sizes for its loop's latency (docs/mavlink.md, bench/latency_margin.py). With 0, a
+# loaded CI machine (about 200 ms round trip) took the vehicle 0.11 m out of the fence; 0.3 m covers ~300 ms.
 PARKED = {"uav1": [15.0, -15.0, -5.0, 0.0, 0.0, 0.0], "uav2": [-15.0, -15.0, -5.0, 0.0, 0.0, 0.0],
           "uav3": [-15.0, 15.0, -5.0, 0.0, 0.0, 0.0]}
 VELOCITY_MASK = 0b110111000111  # position, acceleration, yaw, yaw rate ignored
