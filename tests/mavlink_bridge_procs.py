@@ -11,79 +11,32 @@ that arrive matter more than flight dynamics (those tests use the simulated vehi
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 
 from rta_mavlink.mavlink_io import mavlink, mavutil
+from rta_service_testing.child_process import ChildProcess, free_udp_port, python_env, python_module  # noqa: F401
 
 READY_TIMEOUT = 120.0
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+_SERIAL = itertools.count()  # one err file per process
 
 
 class Process:
-    """A subprocess (``python -m MODULE ARGS``) whose stdout lines are collected by a thread."""
+    """``python -m MODULE ARGS`` as a :class:`ChildProcess` (JAX on the CPU, stderr in a file in
+    ``log_dir``, a line that does not come an AssertionError), plus the bridge's ``done`` counters."""
 
     def __init__(self, module: str, args: list[str], log_dir, env: dict | None = None):
-        self.args = [module, *args]
-        self.lines: list[str] = []
-        self._cv = threading.Condition()
-        self.err_path = os.path.join(str(log_dir), f"{module.rsplit('.', 1)[-1]}-{os.getpid()}-{id(self)}.err")
-        self._err = open(self.err_path, "w")
-        full_env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu", **(env or {}))
-        self.p = subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE, stderr=self._err,
-                                  text=True, env=full_env)
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self):
-        for line in self.p.stdout:
-            with self._cv:
-                self.lines.append(line.rstrip("\n"))
-                self._cv.notify_all()
-
-    def wait_line(self, prefix: str, timeout: float = READY_TIMEOUT) -> str:
-        end = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                for line in self.lines:
-                    if line.startswith(prefix):
-                        return line
-                if self.p.poll() is not None and not self._t.is_alive():
-                    raise AssertionError(f"{self.args} exited rc={self.p.returncode}: {self.stderr()}")
-                left = end - time.monotonic()
-                if left <= 0:
-                    raise AssertionError(f"{self.args}: no {prefix!r} line in {timeout} s; stderr: {self.stderr()}")
-                self._cv.wait(min(left, 0.2))
-
-    def stderr(self) -> str:
-        self._err.flush()
-        with open(self.err_path) as fh:
-            return fh.read()[-4000:]
-
-    def stop(self, sig=signal.SIGTERM, timeout: float = 20.0) -> int:
-        if self.p.poll() is None:
-            self.p.send_signal(sig)
-            try:
-                self.p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(10)
-        self._t.join(5)
-        self._err.close()
-        return self.p.returncode
+        err_path = os.path.join(str(log_dir), f"{module.rsplit('.', 1)[-1]}-{os.getpid()}-{next(_SERIAL)}.err")
+        self.child = ChildProcess(python_module(module, *args), args=[module, *args], err_path=err_path,
+                                  env=python_env({"JAX_PLATFORMS": "cpu", **(env or {})}), error=AssertionError,
+                                  line_timeout=READY_TIMEOUT)
+        self.p, self.args, self.lines, self.err_path = self.child.p, self.child.args, self.child.lines, err_path
+        self.wait_line, self.stderr, self.stop = self.child.wait_line, self.child.stderr, self.child.stop
 
     def done(self) -> dict:
         """The bridge's ``done`` counters (after :meth:`stop`)."""
