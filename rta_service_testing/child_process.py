@@ -29,6 +29,7 @@ import sys
 import tempfile
 import threading
 import time
+import weakref
 
 
 def free_tcp_port() -> int:
@@ -84,6 +85,8 @@ class ChildProcess:
         self.lines: list[str] = []
         self._cv = threading.Condition()
         self._err = open(err_path, "w+") if err_path else tempfile.TemporaryFile(mode="w+")  # w+: pread needs read access
+        if err_path is None:  # readable after stop(), closed (and gone) with this object
+            weakref.finalize(self, self._err.close)
         self._tee = merge_stderr
         self.p = subprocess.Popen(self.argv, stdout=subprocess.PIPE,
                                   stderr=subprocess.STDOUT if merge_stderr else self._err,
@@ -168,6 +171,8 @@ class ChildProcess:
             except ProcessLookupError:  # it ended between poll and signal
                 self.p.wait(10)
         self._reader.join(5)
+        if not self._reader.is_alive():  # (a grandchild may still hold the pipe open: then the reader keeps it)
+            self.p.stdout.close()
         if self.err_path is not None and not self._err.closed:  # the file is complete; a temporary one stays readable
             with self._cv:
                 self._err.close()

@@ -22,10 +22,10 @@ def _run(code: str, cwd) -> subprocess.CompletedProcess:
                           timeout=120)
 
 
-def test_the_declared_plugin_and_the_helpers_import_without_jax():
+def test_the_declared_plugin_and_the_process_helpers_import_without_jax():
     entry = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]["pytest11"]["rta_service"]
     code = ("import sys, importlib\n"
-            f"for m in {[entry, 'rta_service_testing.child_process', 'rta_service_testing.sidecar']!r}:\n"
+            f"for m in {[entry, 'rta_service_testing.child_process', 'rta_service_testing.sidecar', 'rta_mavlink.loopback']!r}:\n"
             "    importlib.import_module(m)\n"
             "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'rta_service', 'zenoh'))\n"
             "assert not heavy, heavy\n"
