@@ -355,6 +355,7 @@ def _packed(msg, sysid=245):
     (_long(M.MAV_CMD_NAV_LAND), dict(), "motion_command"),
     (_long(M.MAV_CMD_DO_FLIGHTTERMINATION, 1), dict(), "motion_command"),
     (_long(M.MAV_CMD_USER_1), dict(), "unlisted_command"),
+    (M.MAVLink_set_gps_global_origin_message(1, 474077420, 85455940, 488000), dict(), "origin_change"),
 ])
 def test_command_policy(msg, vehicle, reason):
     from rta_mavlink import commands as C

@@ -16,7 +16,8 @@ one the dialect does not know, is refused):
   ``MAV_CMD_NAV_TAKEOFF`` (``COMMAND_LONG``) passes only straight up to a target inside
   the static safe set (:func:`takeoff_target`);
 * refused, everything else; among them, by name, every ``MAV_CMD_NAV_*`` command,
-  :data:`MOTION` and ``MISSION_SET_CURRENT``.
+  :data:`MOTION`, ``MISSION_SET_CURRENT`` and ``SET_GPS_GLOBAL_ORIGIN`` (it would move the
+  local frame, and with it the state, under the fence).
 
 A refused command is never forwarded: the sender gets a ``COMMAND_ACK`` with
 ``MAV_RESULT_DENIED`` (:func:`denied_ack`) and both sides a ``STATUSTEXT``. The vehicle
@@ -36,7 +37,8 @@ from rta_mavlink.mavlink_io import mavlink
 from rta_mavlink.setpoints import Home
 
 COMMAND_TYPES = ("COMMAND_LONG", "COMMAND_INT")
-POLICED_TYPES = (*COMMAND_TYPES, "SET_MODE", "MISSION_SET_CURRENT")  # every type the policy decides on
+# every type the policy decides on; SET_GPS_GLOBAL_ORIGIN moves the local frame under the fence (refused)
+POLICED_TYPES = (*COMMAND_TYPES, "SET_MODE", "MISSION_SET_CURRENT", "SET_GPS_GLOBAL_ORIGIN")
 
 M = mavlink
 # Commands that do not translate the vehicle: passed as they are.
@@ -186,6 +188,9 @@ def check(msg, vehicle: Vehicle) -> None:
         return
     if kind == "MISSION_SET_CURRENT":
         raise CommandRefused("motion_command", "MISSION_SET_CURRENT moves the vehicle along its mission")
+    if kind == "SET_GPS_GLOBAL_ORIGIN":
+        raise CommandRefused("origin_change", "SET_GPS_GLOBAL_ORIGIN moves the local frame the fence and the state "
+                                              "are in")
     command = int(msg.command)
     name = command_name(command)
     if command in PASSED:
