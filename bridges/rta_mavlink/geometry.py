@@ -1,12 +1,13 @@
-"""The static safe set of the multirotor scenario's options, for position setpoints' targets and paths.
+"""The static safe set of the multirotor scenario's options, for the targets and straight paths of commands.
 
-A position setpoint is forwarded as it is only when its target **and the straight
-path to it** stay inside the fence (``fence_box = [n_min, n_max, e_min, e_max]``
+``check(p0, p1)`` says whether a segment (a take-off's climb: :mod:`rta_mavlink.commands`)
+stays inside the fence (``fence_box = [n_min, n_max, e_min, e_max]``
 or ``fence_polygon = [[n, e], ...]``), between ``alt_min`` and ``alt_max``
 (altitude = −d), and outside every keep-out cylinder (``keep_outs = [[n, e, radius], ...]``,
 all altitudes), each by ``margin`` m (the scenario's option, default 0). The rest
-of the safe set (speed limit, separation, braking distance) is the service's: it
-decides the velocity that flies the path. Everything here is exact for
+of the safe set (speed limit, separation, braking distance) is the service's; position
+setpoints are never forwarded as they are (the bridge sends the filtered velocity toward
+them), so no path here stands in for its decision. Everything here is exact for
 segments: a box and an altitude band are convex (both ends inside suffice),
 a polygon is crossed by the segment or not, and a cylinder's distance to the
 segment is the 2-D point-to-segment distance.
