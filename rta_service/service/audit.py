@@ -38,11 +38,12 @@ import uuid
 from typing import Any, Callable
 
 from rta_service.service import audit_format as F
+from rta_service.service import audit_rows as R
 from rta_service.service.config import AuditSettings, ConfigError
 
 log = logging.getLogger("rta_service.service")
 
-MAX_PENDING = 16384  # records queued for the writer at most; beyond, a record is dropped (and counted)
+MAX_PENDING = 16384  # records queued for the writer at most (the row ring: a power of two); beyond, dropped and counted
 WARN_EVERY_S = 1.0  # a dropped record is logged at most this often
 CLOSE_TIMEOUT_S = 10.0  # close() waits this long for the writer's last drain (a hung disk must not hang shutdown)
 
@@ -99,7 +100,8 @@ class AuditLog:
         except Exception as exc:  # noqa: BLE001 - e.g. a TOML datetime in the options
             raise ConfigError("audit", f"the configuration cannot be written to the audit header: {exc}") from None
         self._session = uuid.uuid4().hex
-        self._q: collections.deque = collections.deque()
+        # the queue: rows the deciding threads fill in place (audit_rows: why not a queue of records)
+        self._ring = R.RowRing(MAX_PENDING)
         self._flush_records = int(settings.flush_records)
         self._flush_s = settings.flush_ms / 1000.0
         self._wake = threading.Event()
@@ -123,13 +125,15 @@ class AuditLog:
 
     # ------------------------------------------------------------------ the hot path
     def put(self, rec: Record) -> None:
-        """Queue one record (never blocks, never raises)."""
-        q = self._q
-        if self._closed or len(q) >= MAX_PENDING:
-            self._drop({rec[2]: 1}, "audit log closed" if self._closed else f"audit queue full ({MAX_PENDING} records)")
+        """Copy one record into the queue's next row (never blocks, never raises, takes no lock)."""
+        ring = self._ring
+        why = "closed" if self._closed else ring.put(rec)
+        if why is not None:
+            agent = str(rec[2]) if type(rec) is tuple and len(rec) > 2 else "?"
+            self._drop({agent: 1}, "audit log closed" if why == "closed" else f"audit queue full ({MAX_PENDING} records)"
+                       if why == R.FULL else f"not an audit record: {rec!r:.100}")
             return
-        q.append(rec)
-        if len(q) >= self._flush_records and not self._wake.is_set():  # is_set: a read; set(): a lock and a notify
+        if ring.claimed - ring.taken >= self._flush_records and not self._wake.is_set():  # is_set: a read; set(): a lock
             self._wake.set()
 
     def drain_soon(self) -> None:
@@ -163,15 +167,17 @@ class AuditLog:
             self._thread.join(timeout=CLOSE_TIMEOUT_S)
         self._closed = True
         if self._thread.is_alive():  # stuck in a write (a hung disk): shut down anyway, the rest counted as lost
-            left = collections.Counter(r[2] for r in [self._q.popleft() for _ in range(len(self._q))])
+            rows, lost = self._ring.take(final=True)
+            left = collections.Counter(r[2] for r in rows)
+            left.update({"?": lost} if lost else {})
             self._drop(dict(left), f"the writer did not finish within {CLOSE_TIMEOUT_S:g} s", count=sum(left.values()))
             return
-        self._write_pending()  # never started, or a record that came in after the writer's last drain
+        self._write_pending(final=True)  # never started, or a record that came in after the writer's last drain
         self._close_file()
 
     def status(self) -> dict:
         return {"enabled": True, "path": self.path, "session": self._session, "records_written": self.written,
-                "dropped": self.dropped, "pending": len(self._q), "last_error": self.last_error,
+                "dropped": self.dropped, "pending": self._ring.pending(), "last_error": self.last_error,
                 "file_index": self._file_index, "file_bytes": self._size, "max_bytes": self.settings.max_bytes,
                 "keep": self.settings.keep, "flush_records": self.settings.flush_records,
                 "flush_ms": self.settings.flush_ms, "format": f"msgpack column frames v{F.FORMAT_VERSION}"}
@@ -187,9 +193,10 @@ class AuditLog:
                 self._note_error(f"{type(exc).__name__}: {exc}")
         self._write_pending()
 
-    def _write_pending(self) -> None:
-        q = self._q
-        recs = [q.popleft() for _ in range(len(q))]
+    def _write_pending(self, final: bool = False) -> None:
+        recs, lost = self._ring.take(final)
+        if lost:  # claimed by a thread that never published its row (only at close)
+            self._drop({"?": lost}, "a record was still being queued when the log closed")
         with self._drop_lock:
             drops, self._drops_unreported = dict(self._drops_unreported), collections.Counter()
         if not recs and not drops:
@@ -199,14 +206,21 @@ class AuditLog:
         except Exception:  # noqa: BLE001
             instance, replica = None, None
         first = self._record_no
-        payload = F.columns(recs, range(first, first + len(recs)))  # one column a field: C loops, not a loop a record
+        try:
+            payload = R.columns(recs, range(first, first + len(recs)))  # one column a field: C loops
+        except Exception as exc:  # noqa: BLE001 - a record that is not one (a caller's bug): counted, never silent
+            self._drop(dict(collections.Counter(str(r[2]) if len(r) > 2 else "?" for r in recs)),
+                       f"a block could not be encoded: {type(exc).__name__}: {exc}", count=len(recs))
+            with self._drop_lock:
+                self._drops_unreported.update(drops)
+            return
         self._record_no += len(recs)
         payload.update(kind="block", instance=instance, replica=replica, dropped=drops)
         block = F.frame(payload)
         if not self._write(block, instance, replica, first):
-            lost = collections.Counter(r[2] for r in recs)
-            lost.update(drops)  # the drops this block was to report are reported by the next one
-            self._drop(dict(lost), self.last_error or "write failed", count=len(recs))
+            failed = collections.Counter(r[2] for r in recs)
+            failed.update(drops)  # the drops this block was to report are reported by the next one
+            self._drop(dict(failed), self.last_error or "write failed", count=len(recs))
             return
         self.written += len(recs)
 

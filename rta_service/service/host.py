@@ -32,8 +32,9 @@ backup action (or, when that cannot be computed, the fail-safe command) with
 ``fallback = "internal_error"``.
 
 Audit (docs/audit.md): every decision, reset and refused request is handed to the audit log
-(:mod:`~rta_service.service.audit`) as a tuple of references, under the agent's lock, so each
-agent's records are in the order of its decisions; encoding and I/O are the writer thread's.
+(:mod:`~rta_service.service.audit`) under the agent's lock, so each agent's records are in the
+order of its decisions; the log copies what it keeps into a row at once (no lock, no I/O:
+:mod:`~rta_service.service.audit_rows`); encoding and I/O are the writer thread's.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from rta_service.service import audit_format as AF
+from rta_service.service import gc_freeze
 from rta_service.service import protocol as P
 from rta_service.service.agent import AgentRuntime, check_time
 from rta_service.service.audit import AuditLog, NullAudit, header_for
@@ -130,6 +132,7 @@ class ServiceHost:
         self._last_desired_seq: dict[str, int] = {}
         self.outlet: Outlet = NullOutlet()
         self._started: float | None = None
+        self._frozen = False  # holds gc_freeze between start() and stop()
         self.layout = state_layout(scenario, self.agents, cfg.fail_safe)  # static: built once
         # last: a path that cannot be opened is a start-up error once the filters are known to build
         self.audit = (AuditLog(cfg.audit, header_for(cfg, scenario, self.agent_names, _package_version()))
@@ -142,8 +145,8 @@ class ServiceHost:
 
     def _record(self, kind: str, op: str, agent: str, seq=None, t=None, x=None, u_des=None, dt=None,
                 reply: dict | None = None, code: str | None = None, message: str | None = None) -> None:
-        """Hand one record to the audit log (references only: the arrays are the request's own,
-        the reply is not changed after this)."""
+        """Hand one record to the audit log: it copies what it keeps at once (``audit_rows``), so
+        nothing of the request or the reply is held after this returns."""
         self.audit.put((kind, op, agent, seq, t, x, u_des, dt, reply, code, message, time.time()))
 
     # ------------------------------------------------------------------ fail-safe commands
@@ -463,7 +466,10 @@ class ServiceHost:
 
     def start(self):
         """Start the watchdog and the uptime clock (the transport calls this once its
-        subscriptions are in place)."""
+        subscriptions are in place), and freeze the start-up objects (:mod:`~rta_service.service.gc_freeze`)."""
+        if not self._frozen:
+            self._frozen = True
+            gc_freeze.hold()
         self.audit.start()
         self.watchdog.start()
         self._started = time.monotonic()
@@ -472,3 +478,6 @@ class ServiceHost:
         """Stop the watchdog, then drain, fsync and close the audit log (nothing queued is lost)."""
         self.watchdog.stop()
         self.audit.close()
+        if self._frozen:
+            self._frozen = False
+            gc_freeze.release()

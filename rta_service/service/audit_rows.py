@@ -1,0 +1,187 @@
+"""The audit log's queue: a preallocated ring of rows that the deciding threads fill and the writer empties.
+
+Why not a queue of the records themselves (the previous design): a queued record kept the
+request's arrays and the reply's dict, lists and floats alive until the writer came by. The
+deciding thread's garbage collector then found thousands of live containers a block (a
+collection every few hundred requests, each promoting them), and the writer read every one of
+them back from memory gone cold, then freed them: 5 to 10 µs of CPU a record, taken from the
+deciding threads through the interpreter lock. Here the deciding thread copies what it decided,
+while it is still in cache, into one flat tuple a row in a preallocated ring: ``x`` and ``u_des``
+as their float64 bytes (``tobytes``: one ``memcpy`` each), the reply's ``u`` and constraint
+values as tuples of floats, its ``active`` as a tuple of names, the scalars as they are. A row
+holds no container the collector has to follow (bytes, strings and numbers are not tracked; its
+inner tuples are untracked at their first collection, the row at its second), so nothing reaches
+the oldest generation, and the reply dict is garbage as soon as the reply is sent, as with the log
+off.
+
+The writer takes a whole run of consecutive rows at once: one transposition of the tuples, one
+``bytes.join`` a vector field, one ``struct.pack`` for ``u`` and for the values: the columns of
+:func:`~rta_service.service.audit_format.columns`'s format-2 block, the same bytes
+(``tests/test_audit_rows.py`` compares them frame for frame).
+
+A record that does not fit (a refusal with no ``x``, a watchdog record with no ``u_des``, a
+vector that is not 1-D float64, anything unusual) is kept as its original record tuple
+(:class:`Slow`), and a run holding one is encoded by
+:func:`~rta_service.service.audit_format.columns` (the slower path, for rare records).
+
+No lock on the hot path: a row is claimed with ``next()`` on an ``itertools.count`` (one C call,
+atomic under the interpreter lock), filled, and published by storing its tuple in the row list,
+last. The writer takes the rows in claim order up to the first one not yet published (a thread
+preempted between its claim and its store: it is taken at the next pass). A claim more than
+``capacity`` ahead of the writer is **dropped** (the queue is full): its number is kept in
+``holes`` so the writer steps over it, and the caller counts it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import struct
+import sys
+
+import numpy as np
+
+from rta_service.service import audit_format as F
+
+_F64 = np.dtype(np.float64)
+_SCALARS = F.SCALARS  # a fast row: these, in this order, then names, values, u, x bytes, u_des bytes
+_N_SCALARS = len(_SCALARS)
+
+
+RECORD_LEN = 12  # (kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at): audit.Record
+FULL = "full"  # put's answers when a record is not kept
+NOT_A_RECORD = "not a record"
+
+
+class Slow(tuple):
+    """A row kept as its original record tuple (:data:`~rta_service.service.audit.Record` order)."""
+
+    __slots__ = ()
+
+
+class RowRing:
+    """``capacity`` rows (a power of two), filled by the deciding threads, emptied by the writer."""
+
+    def __init__(self, capacity: int):
+        if capacity <= 0 or capacity & (capacity - 1):
+            raise ValueError(f"capacity {capacity}: a power of two is needed")
+        self.capacity = capacity
+        self._mask = capacity - 1
+        self._rows: list = [None] * capacity
+        self._claims = itertools.count()
+        self.claimed = 0  # about the claims made (drops included): a gauge for pending(), never used for order
+        self.taken = 0  # claims the writer has taken (rows and drops alike); only the writer moves it
+        self.holes: dict[int, bool] = {}  # the dropped claims the writer has not stepped over yet
+
+    def pending(self) -> int:
+        return max(0, self.claimed - self.taken)
+
+    # ------------------------------------------------------------------ the deciding threads
+    def put(self, rec: tuple) -> str | None:
+        """Copy one record into a row: None, or why it was not kept (the caller counts it dropped)."""
+        k = next(self._claims)
+        self.claimed = k + 1  # a racing thread may store an older k: a gauge only
+        if k - self.taken >= self.capacity:
+            self.holes[k] = True
+            return FULL
+        try:
+            row = _fast_row(*rec)
+        except Exception:  # noqa: BLE001 - anything unusual: kept as it is, encoded the slow way
+            if type(rec) is not tuple or len(rec) != RECORD_LEN:
+                self.holes[k] = True
+                return NOT_A_RECORD
+            row = Slow(rec)
+        self._rows[k & self._mask] = row  # last: the row is published (the writer takes it from now on)
+        return None
+
+    # ------------------------------------------------------------------ the writer thread
+    def take(self, final: bool = False) -> tuple[list, int]:
+        """Every published row from the writer's position on, in claim order: ``(rows, lost)``.
+
+        ``rows``: the fast rows' tuples or :class:`Slow` records. Dropped claims (``put`` returned
+        False: the caller counted them) are stepped over. The pass stops at the first claim not yet
+        published (or not yet made). ``final`` (at close, no deciding thread left): every claim made
+        is stepped over; ``lost`` counts those never published (0 otherwise)."""
+        rows, mask, lost = self._rows, self._mask, 0
+        k = self.taken
+        # final: up to the exact claim count (that claim itself is never used). Otherwise up to the first
+        # claim not published: past taken + capacity a slot can only be empty (its claim was a drop, as
+        # ``taken`` moves only at the end), so the scan also steps over a whole burst of drops.
+        end = next(self._claims) if final else None
+        taken_rows: list = []
+        while end is None or k < end:
+            slot = k & mask
+            r = rows[slot]
+            if r is None:
+                if self.holes.pop(k, None) is None:
+                    if not final:
+                        break  # not yet published, or not yet claimed: the next pass
+                    lost += 1
+            else:
+                rows[slot] = None
+                taken_rows.append(r)
+            k += 1
+        self.taken = k
+        return taken_rows, lost
+
+
+def _fast_row(kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at) -> tuple:
+    """A record as a fast row, or :class:`Slow` (raises for a reply that is not a reply)."""
+    if reply is None or x is None or u_des is None or x.dtype is not _F64 or u_des.dtype is not _F64 \
+            or x.ndim != 1 or u_des.ndim != 1:
+        return Slow((kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at))
+    values = reply["values"]
+    stale = reply.get("stale")
+    return (kind, op, agent, seq, t, at, dt, tuple(reply["active"]), reply["status"], reply["fallback"],
+            reply["intervening"], reply["latency_us"], None if stale is None else tuple(stale), code, message,
+            tuple(values), tuple(values.values()), tuple(reply["u"]), x.tobytes(), u_des.tobytes())
+
+
+def columns(rows: list, records: range) -> dict:
+    """A format-2 block's ``n``, ``columns`` and ``names`` from taken rows: the same block
+    :func:`~rta_service.service.audit_format.columns` makes from the records they came from."""
+    if not rows or any(type(r) is not tuple for r in rows):
+        return F.columns([_as_record(r) for r in rows], records)
+    fields = list(zip(*rows))  # one transposition: a tuple a field
+    s = dict(zip(_SCALARS, fields))
+    names, values, u, x, u_des = fields[_N_SCALARS:]
+    index = {k: i for i, k in enumerate(dict.fromkeys(names))}
+    flat_values = list(itertools.chain.from_iterable(values))
+    flat_u = list(itertools.chain.from_iterable(u))
+    cols = {"record": list(records), "kind": s["kind"], "op": s["op"], "agent": s["agent"], "seq": s["seq"],
+            "t": s["t"], "at": s["at"], "dt": s["dt"], "x": [_lengths(x, 8), _joined(x)],
+            "u_des": [_lengths(u_des, 8), _joined(u_des)],
+            "u": [_lengths(u, 1), struct.pack(f"<{len(flat_u)}d", *flat_u)],
+            "values": [list(map(index.__getitem__, names)), struct.pack(f"<{len(flat_values)}d", *flat_values)],
+            "active": s["active"], "status": s["status"], "fallback": s["fallback"],
+            "intervening": s["intervening"], "latency_us": s["latency_us"], "stale": s["stale"], "code": s["code"],
+            "message": s["message"]}  # the order of audit_format.columns: the same bytes
+    return {"n": len(rows), "columns": cols, "names": [list(k) for k in index]}
+
+
+_LITTLE = sys.byteorder == "little"
+
+
+def _lengths(parts: tuple, size: int) -> list:
+    """Each part's length in float64s (``size``: bytes an entry): one list, a C loop when all agree (the usual block)."""
+    lens = set(map(len, parts))
+    if len(lens) == 1:
+        return [lens.pop() // size] * len(parts)
+    return [n // size for n in map(len, parts)]
+
+
+def _joined(parts: tuple) -> bytes:
+    """The rows' native float64 bytes as one little-endian run."""
+    data = b"".join(parts)
+    return data if _LITTLE else np.frombuffer(data, dtype=_F64).astype("<f8").tobytes()
+
+
+def _as_record(row) -> tuple:
+    """A taken row as the record tuple it came from (a :class:`Slow` row is one already)."""
+    if type(row) is not tuple:
+        return tuple(row)
+    (kind, op, agent, seq, t, at, dt, active, status, fallback, intervening, latency, stale, code, message,
+     names, values, u, x, u_des) = row
+    reply = {"u": u, "values": dict(zip(names, values)), "active": active, "status": status, "fallback": fallback,
+             "intervening": intervening, "latency_us": latency, "stale": stale}
+    return (kind, op, agent, seq, t, np.frombuffer(x, dtype=_F64), np.frombuffer(u_des, dtype=_F64), dt, reply, code,
+            message, at)
