@@ -278,6 +278,37 @@ def test_a_command_outside_the_bounds_becomes_the_fail_safe(scenario):
     assert got["agents"]["deputy2"]["status"] != "fail_safe"
 
 
+@pytest.mark.parametrize("bad", [5.0, np.nan, np.inf], ids=["outside", "nan", "inf"])
+def test_a_bad_row_of_the_team_program_becomes_that_agents_fail_safe(fresh, scenario, bad):
+    """The batch check of the vmapped program's output (fault injected into its rows): a command
+    outside the bounds or not finite is that agent's internal-error fail-safe, its filter state stays
+    as it was; the other rows of the same call are decided and their states advance."""
+    th, sh = fresh
+    tf = next(iter(th.team_requests._teams.values()))
+    real, u_cols = tf.decide, tf.filt._packing.u
+
+    def faulty(x, U, dt):
+        out = real(x, U, dt).copy()
+        out[tf.names.index("deputy3"), u_cols.start + 1] = bad
+        return out
+
+    x, u = list(states(scenario, 2))[1]
+    before = th.agents["deputy3"].rta._flat.copy()
+    tf.decide = faulty
+    try:
+        got = team(th, team_body(1, 0.0, x, u))
+    finally:
+        del tf.decide
+    assert got["vmapped"] == 5  # decided by the program: the check is the batch one
+    e = got["agents"]["deputy3"]
+    assert (e["status"], e["fallback"], e["intervening"]) == ("fail_safe", P.FALLBACK_INTERNAL, True)
+    assert all(-1.0 <= v <= 1.0 for v in e["u"]) and th.agents["deputy3"].error_codes[P.E_INTERNAL] == 1
+    assert np.array_equal(th.agents["deputy3"].rta._flat, before)
+    for a in ("deputy1", "deputy2", "deputy4", "deputy5"):
+        assert same_decision(got["agents"][a], single(sh, a, 1, 0.0, x, u[a]))
+        assert np.array_equal(th.agents[a].rta._flat, sh.agents[a].rta._flat)
+
+
 # ---------------------------------------------------------------- the audit log and replay
 def test_team_decisions_are_audited_per_agent_and_replay_recomputes_them(scenario, tmp_path):
     path = str(tmp_path / "audit.log")

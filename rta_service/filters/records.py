@@ -229,13 +229,7 @@ class PackedLayout:
         # List slicing: per-element numpy access costs more than the rest together.
         intervening, status, fallback, mode, source = vals[self._flags]
         act = vals[self._active]
-        if 1.0 in act:
-            labels, pts = self.row_labels, vals[self._points]
-            active = tuple(
-                labels[i] if pts[i] < 0 else f"{labels[i]}@{int(pts[i])}" for i, a in enumerate(act) if a == 1.0
-            )
-        else:
-            active = ()
+        active = _active_labels(self.row_labels, act, vals[self._points]) if 1.0 in act else ()
         h, phi = vals[self._h], vals[self._phi]
         names = self.constraint_names
         values = dict(zip(names, h))
@@ -251,3 +245,71 @@ class PackedLayout:
             mode_name,
             SOURCE_NAMES[source],
         )
+
+    # -- a team's decision records, every row at once (host) ----------------------
+    def rows(self, out: np.ndarray) -> "DecodedRows":
+        """Every row of a team's output ``out`` (one row per agent) decoded at once: numpy over the
+        batch and one ``tolist`` per field (a per-row decode costs ~15 µs an agent, most of a
+        64-agent step's host time); Python per row only to name codes and active rows."""
+        flags = out[:, self._flags].tolist()  # per row: intervening, status, fallback, mode, source
+        rows, cols = np.nonzero(out[:, self._active] == 1.0)  # every active entry, row by row
+        active: list[tuple[str, ...]] = [()] * len(flags)
+        if rows.size:
+            labels, pts = self.row_labels, out[:, self._points][rows, cols]
+            if pts.max() < 0:  # no row built at a backup-trajectory point (explicit filters)
+                named = [labels[c] for c in cols.tolist()]
+            else:
+                named = [labels[c] if p < 0 else f"{labels[c]}@{int(p)}" for c, p in zip(cols.tolist(), pts.tolist())]
+            ends = np.searchsorted(rows, np.arange(len(flags) + 1)).tolist()  # row i's entries: ends[i]:ends[i+1]
+            for i in np.unique(rows).tolist():
+                active[i] = tuple(named[ends[i]:ends[i + 1]])
+        mode = [MODE_NAMES[f[3]] for f in flags]  # a code that is not one raises KeyError, as in result()
+        h, phi = out[:, self._h], out[:, self._phi]
+        return DecodedRows(
+            u=out[:, self.u].tolist(),
+            intervening=[f[0] == 1.0 for f in flags],
+            active=active,
+            h=h.tolist(),
+            phi=None if np.array_equal(h, phi) else phi.tolist(),  # φ defaults to h (NaN rows: listed)
+            status=[S.STATUS_NAMES[f[1]] for f in flags],
+            fallback=[md if f[2] == 1.0 else None for md, f in zip(mode, flags)],
+            mode=mode,
+            trajectory=[SOURCE_NAMES[f[4]] for f in flags],
+        )
+
+    def results(self, out: np.ndarray) -> list[FilterResult]:
+        """The :class:`FilterResult` of every row of ``out`` (what :meth:`result` gives row by row)."""
+        d = self.rows(out)
+        names = self.constraint_names
+        phis = d.h if d.phi is None else d.phi
+        U = np.array(out[:, self.u])  # one copy; each result's ``u`` is its row of it
+        results = []
+        for i, h in enumerate(d.h):
+            values = dict(zip(names, h))
+            phi = phis[i]
+            results.append(FilterResult(U[i], d.intervening[i], d.active[i], values,
+                                        values.copy() if h == phi else dict(zip(names, phi)),
+                                        d.status[i], d.fallback[i], d.mode[i], d.trajectory[i]))
+        return results
+
+
+class DecodedRows(NamedTuple):
+    """A team's output decoded over the batch (:meth:`PackedLayout.rows`): one list per field, one
+    entry per row, Python values (``u``, ``h``, ``phi``: lists of floats; ``phi`` None when it equals
+    ``h`` in every row)."""
+
+    u: list
+    intervening: list
+    active: list
+    h: list
+    phi: list | None
+    status: list
+    fallback: list
+    mode: list
+    trajectory: list
+
+
+def _active_labels(labels: tuple, act: list, pts: list) -> tuple[str, ...]:
+    """The names of a row's active QP rows (``act``: 1.0/True where active), with the backup-trajectory
+    point each was built at when it has one (``label@point``)."""
+    return tuple(labels[i] if pts[i] < 0 else f"{labels[i]}@{int(pts[i])}" for i, a in enumerate(act) if a == 1.0)

@@ -93,6 +93,16 @@ class TeamFilter:
             InvalidInputError: ``x`` not the filter's state shape, ``u_des``
                 not ``(N, m)``, NaN/inf in either, or a bad ``dt``.
         """
+        return self.filt._packing.results(self.decide(x, u_des, dt))
+
+    def decide(self, x, u_des, dt: float) -> np.ndarray:
+        """``filter``'s decisions as the packed output, one row per agent (``PackedLayout`` says
+        where each field lies; :meth:`PackedLayout.rows` decodes them all at once): for a caller
+        that builds its own records from the batch. Every agent's filter state is advanced.
+
+        Raises:
+            InvalidInputError: as :meth:`filter`.
+        """
         f, layout = self.filt, self.filt._packing
         N, m = self.size, f.system.m
         xv = f._as_state_vector(x, check_finite=False)
@@ -115,5 +125,5 @@ class TeamFilter:
             patched = with_fallback(self._programs, layout, out, inputs, self.params)
             out = np.where(failed[:, None], patched, out)
         self._flat = out[:, layout.state].copy()
-        return [layout.result(vals, np.array(vals[layout.u])) for vals in out.tolist()]
+        return out
 

@@ -156,6 +156,8 @@ class TeamRequests:
         self._lock = threading.Lock()
         self._bounds: dict[str, tuple[list, list]] = {}  # agent -> its filter's control bounds, as floats
         self._groups = self._group_agents()
+        self._rows = {k: {a: i for i, a in enumerate(names)} for k, names in set(self._groups.values())}
+        self._group_bounds: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # group key -> (lo, hi), (N, m)
         for key, _ in self._groups.values():
             self._team_locks.setdefault(key, threading.Lock())
 
@@ -224,7 +226,7 @@ class TeamRequests:
             reply = {"v": P.PROTOCOL_VERSION, "seq": req.seq, "agents": entries, "vmapped": vmapped, "latency_us": lat}
             if req.strict_json and enc == P.JSON:
                 return True, P.dumps_strict(reply, listed=True), enc
-            return True, P.dumps(reply, enc, finite=_all_finite(entries, lat)), enc
+            return True, P.dumps(reply, enc, finite=enc == P.JSON and _all_finite(entries, lat)), enc  # (msgpack: any float)
         except P.ProtocolError as exc:
             return self._refuse(req, exc.code, exc.message, enc)
         except Exception as exc:  # noqa: BLE001 - never escape
@@ -328,33 +330,50 @@ class TeamRequests:
         return vmapped
 
     def _decide_team(self, key: int, part: list[_Member], req: TeamRequest) -> bool:
-        """One call of the group's team program; False (nothing changed) when it cannot be used."""
+        """One call of the group's team program; False (nothing changed) when it cannot be used.
+        The output is checked and turned into replies over the whole batch (numpy, one ``tolist``
+        per field), not agent by agent."""
         names = self._groups[part[0].name][1]
         team = self._ready(key, names, req)
         if team is None:
             return False
-        rows = {a: i for i, a in enumerate(names)}
+        rows = self._rows[key]
+        idx = [rows[m.name] for m in part]
         U = np.zeros((len(names), self.host.control_dim))
-        for m in part:
-            U[rows[m.name]] = m.u_des
+        U[idx] = [m.u_des for m in part]
+        layout = team.filt._packing
         with self._team_locks[key]:  # two team requests on parts of one group share its TeamFilter
             # each agent's own filter state in (the members not asked for: theirs, and their rows dropped)
             team._flat = np.stack([self.host.agents[a].rta._flat for a in names])
             try:
-                results = team.filter(req.x, U, req.dt)
+                out = team.decide(req.x, U, req.dt)[idx]  # the members' rows, in their order
+                decoded = layout.rows(out)
             except Exception:  # noqa: BLE001 - e.g. invalid_input: each agent alone says what it is
                 log.debug("team program refused; deciding alone", exc_info=True)
                 return False
-            states = team._flat
-        for m in part:
-            i = rows[m.name]
-            reply = P.result_to_reply(m.seq, results[i], 0.0)
-            if self._command_ok(m.rt, reply["u"]):
-                m.rt.rta._flat = states[i].copy()
+        ok = self._commands_ok(key, names, idx, out[:, layout.u], layout.m).tolist()
+        states = out[:, layout.state]
+        for j, m in enumerate(part):
+            reply = _reply(m.seq, decoded, j, layout.constraint_names)
+            if ok[j]:
+                m.rt.rta._flat = states[j].copy()
                 m.entry = reply
             else:  # the filter state stays as it was (the decision failed), as in host.decide
                 m.entry = self._internal_error(m, req, reply["u"])
         return True
+
+    def _commands_ok(self, key: int, names: tuple[str, ...], idx: list[int], u: np.ndarray, m: int) -> np.ndarray:
+        """Per row of ``u`` (the rows ``idx`` of the group ``names``): finite, of the control size,
+        within its agent filter's control bounds (the check :meth:`_command_ok` makes, over the batch)."""
+        if m != self.host.control_dim:
+            return np.zeros(len(idx), dtype=bool)
+        bounds = self._group_bounds.get(key)
+        if bounds is None:
+            per_agent = [self._agent_bounds(self.host.agents[a]) for a in names]
+            bounds = self._group_bounds[key] = (np.array([b[0] for b in per_agent], dtype=np.float64),
+                                                np.array([b[1] for b in per_agent], dtype=np.float64))
+        lo, hi = bounds[0][idx], bounds[1][idx]
+        return np.isfinite(u).all(axis=1) & (u >= lo).all(axis=1) & (u <= hi).all(axis=1)
 
     def _alone(self, m: _Member, req: TeamRequest) -> dict:
         try:
@@ -377,11 +396,14 @@ class TeamRequests:
         """Finite, of the control size, within the agent filter's control bounds."""
         if len(u) != self.host.control_dim or not all(map(math.isfinite, u)):
             return False
+        lo, hi = self._agent_bounds(rt)
+        return all(a <= v <= b for a, v, b in zip(lo, u, hi))
+
+    def _agent_bounds(self, rt: Any) -> tuple[list, list]:
         bounds = self._bounds.get(rt.name)
         if bounds is None:
             bounds = self._bounds[rt.name] = control_bounds(rt.rta, self.host.control_dim)
-        lo, hi = bounds
-        return all(a <= v <= b for a, v, b in zip(lo, u, hi))
+        return bounds
 
     def _finish(self, m: _Member, req: TeamRequest, payload: bytes, now: float, lat: float) -> None:
         """Counters, bookkeeping and the audit record of a decided (or fail-safe) member; caller holds its lock."""
@@ -408,6 +430,17 @@ class TeamRequests:
         rt.latencies.append(lat)
         rt.last_reply = reply
         host._record(AF.DECIDE, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, reply)
+
+
+def _reply(seq: int, d: Any, j: int, names: tuple[str, ...]) -> dict:
+    """Row ``j`` of decoded team output ``d`` (:class:`~rta_service.filters.records.DecodedRows`) as
+    a reply: exactly ``protocol.result_to_reply(seq, result, 0.0)`` of that row's ``FilterResult``."""
+    reply = {"v": P.PROTOCOL_VERSION, "seq": seq, "u": d.u[j], "intervening": d.intervening[j],
+             "active": list(d.active[j]), "values": dict(zip(names, d.h[j])), "status": d.status[j],
+             "fallback": d.fallback[j], "latency_us": 0.0}
+    if d.trajectory[j] == P.TRAJECTORY_MODEL_FALLBACK:
+        reply[P.TRAJECTORY_FIELD] = P.TRAJECTORY_MODEL_FALLBACK
+    return reply
 
 
 def _all_finite(entries: dict, lat: float) -> bool:
