@@ -22,51 +22,10 @@ import json
 import math
 import os
 import signal
-import socket
-import subprocess
 import sys
 import time
 
-DEMO = "rta_service.service.demo:make_scenario"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def ep(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-class Fleet:
-    """The subprocesses of one measurement; all SIGKILLed on exit (resumed first if stopped)."""
-
-    def __init__(self):
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, *args: str) -> subprocess.Popen:
-        p = subprocess.Popen([sys.executable, "-m", "rta_service.cli", *args], stdout=subprocess.PIPE,
-                             stderr=subprocess.DEVNULL, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        self.procs.append(p)
-        return p
-
-    @staticmethod
-    def ready(p: subprocess.Popen) -> None:
-        for line in p.stdout:
-            if line.startswith("READY"):
-                return
-        raise SystemExit(f"{p.args} exited before READY (rc={p.wait()})")
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait(10)
+from fleet import DEMO, Fleet, ep, free_port
 
 
 def _request(c, x, dt, k):
@@ -83,7 +42,6 @@ def peer(args) -> dict:
     with Fleet() as fleet:
         svc = fleet.start("serve", "--scenario", DEMO, "--filter-kind", "demo", "--listen", ep(port),
                           "--lease-ms", str(args.lease_ms))
-        fleet.ready(svc)
         with RTAClient(connect=[ep(port)], timeout=args.timeout) as c:
             c.wait_ready(30)
             _request(c, x, sc.dt, 0)
@@ -114,12 +72,12 @@ def router(args) -> dict:
     x = sc.initial_state()
     rport = free_port()
     with Fleet() as fleet:
-        fleet.ready(fleet.start("router", "--listen", ep(rport)))
+        fleet.start("router", "--listen", ep(rport))
         extra = ["--lease-ms", str(args.lease_ms)]
         reps = [fleet.start("serve", "--scenario", DEMO, "--filter-kind", "demo", "--zenoh-mode", "client",
-                            "--connect", ep(rport), *extra) for _ in range(2)]
-        for p in reps:
-            fleet.ready(p)
+                            "--connect", ep(rport), *extra, ready=False) for _ in range(2)]
+        for p in reps:  # both start up at once
+            p.wait_line("READY")
         with RTAClient(connect=[ep(rport)], mode="client", timeout=args.timeout) as c:
             c.wait_ready(30)
             end = time.monotonic() + 10

@@ -27,49 +27,11 @@ import argparse
 import json
 import os
 import signal
-import socket
 import statistics
-import subprocess
 import sys
 import time
 
-DEMO = "rta_service.service.demo:make_scenario"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def ep(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-class Fleet:
-    """The subprocesses of one measurement; all SIGKILLed on exit (resumed first if stopped)."""
-
-    def __init__(self):
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, *args: str) -> subprocess.Popen:
-        p = subprocess.Popen([sys.executable, "-m", "rta_service.cli", *args], stdout=subprocess.PIPE,
-                             stderr=subprocess.DEVNULL, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        self.procs.append(p)
-        for line in p.stdout:
-            if line.startswith("READY"):
-                return p
-        raise SystemExit(f"{p.args} exited before READY (rc={p.wait()})")
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        for p in self.procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGCONT)
-                p.kill()
-                p.wait(10)
+from fleet import DEMO, Fleet, ep, free_port
 
 
 def _roles(c) -> dict[int, str]:
