@@ -166,6 +166,7 @@ MOTION = {
     "DO_SET_MODE_BASE_AUTO": lambda: _long(M.MAV_CMD_DO_SET_MODE, 128 | 4),  # base mode only, AUTO flag
     "DO_MOTOR_TEST": lambda: _long(M.MAV_CMD_DO_MOTOR_TEST, 1, 0, 100.0, 5.0),
     "DO_SET_POSITION_YAW_THRUST": lambda: _long(45001, 0.0, 1.0),  # not in the dialect: unknown is refused
+    "FORCED_DISARM": lambda: _long(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196),  # motors off in flight: it falls
 }
 
 
@@ -197,6 +198,46 @@ def test_set_mode_and_mission_set_current_messages_are_refused(rig):
     time.sleep(0.05)
     arrived = [m for m in rig.autopilot.messages(since=since) if m.get_type() in ("SET_MODE", "MISSION_SET_CURRENT")]
     assert [(m.get_type(), m.custom_mode) for m in arrived] == [("SET_MODE", 6 << 16)]
+
+
+def test_a_guided_goto_mission_item_is_refused_and_an_upload_passes(rig):
+    """Defect: MISSION_ITEM_INT with current = 2 is ArduPilot's guided go-to (MAVProxy's "fly to"): it went
+    through as mission traffic and the vehicle flew there at once. A mission upload's item (current 0) passes."""
+    goto = M.MAVLink_mission_item_int_message(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT,
+                                              2, 1, 0, 0, 0, 0, 474077420, 85455940, 50.0, 0)
+    upload = M.MAVLink_mission_item_int_message(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT,
+                                                0, 1, 0, 0, 0, 0, 474077420, 85455940, 50.0, 0)
+    with rig.offboard.lock:
+        rig.offboard.received.clear()
+    since = time.monotonic()
+    rig.offboard.send(goto)
+    ack = rig.offboard.wait_for(lambda m: m.get_type() == "MISSION_ACK", 2)
+    assert ack.type == M.MAV_MISSION_DENIED and (ack.target_system, ack.target_component) == (245, 190)
+    rig.offboard.send(upload)
+    got = rig.autopilot.wait_for(lambda m: m.get_type() == "MISSION_ITEM_INT", 2)
+    time.sleep(0.05)
+    assert [m.current for m in rig.autopilot.messages("MISSION_ITEM_INT", since)] == [0]
+    assert bytes(got.get_msgbuf()) == bytes(upload.get_msgbuf())
+
+
+def test_avoidance_trajectories_are_refused(rig):
+    """Defect: TRAJECTORY_REPRESENTATION_WAYPOINTS (PX4's avoidance interface, flown in its AUTO modes)
+    passed unchecked."""
+    nan5 = [NAN] * 5
+    traj = M.MAVLink_trajectory_representation_waypoints_message(0, 1, [30.0] + [NAN] * 4, [0.0] + [NAN] * 4,
+                                                                  [-5.0] + [NAN] * 4, *([nan5] * 6), [NAN] * 5,
+                                                                  [NAN] * 5, [M.MAV_CMD_NAV_WAYPOINT] + [0] * 4)
+    since = time.monotonic()
+    before = rig.bridge.counters.refused["unfiltered_control"]
+    for _ in range(3):
+        rig.offboard.send(traj)
+        time.sleep(0.02)
+    time.sleep(0.1)
+    assert rig.autopilot.messages("TRAJECTORY_REPRESENTATION_WAYPOINTS", since) == []
+    assert rig.bridge.counters.refused["unfiltered_control"] == before + 3
+    for _ in range(5):  # a valid stream again (the refusal holds)
+        rig.offboard.send(velocity(0.0))
+        time.sleep(0.02)
 
 
 def test_non_motion_commands_still_pass_unchanged(rig):
@@ -318,6 +359,13 @@ def test_sample_clock_lateness_and_restart():
     t = 13.0
     taken = [c.take(500 + 20 * i, t + 0.02 * i) for i in range(15)]
     assert taken[:10] == [None] * 10 and all(x is not None for x in taken[11:])
+    # the uint32 counter wraps after 49.7 days: the sample after the wrap continues the timeline, a late one
+    # from before it is older
+    w = SampleClock()
+    top = (1 << 32) - 30
+    assert w.take(top - 20, 5.0) is not None and w.take(top, 5.02) is not None
+    assert w.take(10, 5.06) == pytest.approx(5.06, abs=2e-3)  # 40 ms after `top`, on time
+    assert w.take(top - 10, 5.07) is None and w.take(30, 5.08) is not None
     # a burst of old samples (arrival does not advance with them) never starts a timeline
     c2 = SampleClock(restart_gap=1.0, confirm=0.2)
     c2.take(5000, 1.0)
@@ -355,6 +403,9 @@ def _packed(msg, sysid=245):
     (_long(M.MAV_CMD_NAV_LAND), dict(), "motion_command"),
     (_long(M.MAV_CMD_DO_FLIGHTTERMINATION, 1), dict(), "motion_command"),
     (_long(M.MAV_CMD_USER_1), dict(), "unlisted_command"),
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 2989), dict(), "forced_arming"),
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 0), dict(), None),
+    (M.MAVLink_mission_item_int_message(1, 1, 0, 6, 16, 3, 1, 0, 0, 0, 0, 0, 0, 80.0, 0), dict(), "motion_command"),
     (M.MAVLink_set_gps_global_origin_message(1, 474077420, 85455940, 488000), dict(), "origin_change"),
 ])
 def test_command_policy(msg, vehicle, reason):
@@ -382,9 +433,10 @@ def test_every_dialect_command_has_a_verdict_and_motion_is_never_passed():
             C.check(_packed(_long(command, *([NAN] * 7))), v)
         except C.CommandRefused:
             pass
-    denied = C.denied_ack(_packed(_long(M.MAV_CMD_DO_REPOSITION)))
+    denied = C.denied_reply(_packed(_long(M.MAV_CMD_DO_REPOSITION)))
     assert (denied.command, denied.result, denied.target_system, denied.target_component) == (
         M.MAV_CMD_DO_REPOSITION, M.MAV_RESULT_DENIED, 245, 190)
+    assert C.denied_reply(_packed(M.MAVLink_set_mode_message(1, 1, 0))) is None
 
 
 def test_addressing_of_setpoints():

@@ -258,9 +258,10 @@ class Bridge:
             self.counters.refused[exc.reason] += 1
             what = C.command_name(msg.command) if msg.get_type() in C.COMMAND_TYPES else msg.get_type()
             self._text("warning", f"RTA refused {what.removeprefix('MAV_CMD_')}: {exc.reason}")
-            if msg.get_type() in C.COMMAND_TYPES:
+            reply = C.denied_reply(msg)  # COMMAND_ACK / MISSION_ACK denied, so the sender knows
+            if reply is not None:
                 sysid, compid = self._target()
-                self.offboard.send_message(C.denied_ack(msg), sysid, compid, self._text_seq)
+                self.offboard.send_message(reply, sysid, compid, self._text_seq)
             return
         if self.autopilot.forward(msg):
             self.counters.forwarded["offboard->autopilot"] += 1

@@ -7,7 +7,7 @@ how fast. None of that is decided by the RTA service, so it must not pass unchec
 The policy is an **allowlist** (fail closed: a command this module does not list, or
 one the dialect does not know, is refused):
 
-* passed unchanged: arming and disarming, requests for messages and information,
+* passed unchanged: arming and disarming (not forced), requests for messages and information,
   message intervals, calibration and storage, camera, gimbal, video, logging, payload
   and yaw-only commands (:data:`PASSED`: none of them translates the vehicle);
 * checked: ``MAV_CMD_DO_SET_MODE`` and ``SET_MODE`` pass only into a mode whose motion
@@ -16,11 +16,13 @@ one the dialect does not know, is refused):
   ``MAV_CMD_NAV_TAKEOFF`` (``COMMAND_LONG``) passes only straight up to a target inside
   the static safe set (:func:`takeoff_target`);
 * refused, everything else; among them, by name, every ``MAV_CMD_NAV_*`` command,
-  :data:`MOTION`, ``MISSION_SET_CURRENT`` and ``SET_GPS_GLOBAL_ORIGIN`` (it would move the
+  :data:`MOTION`, ``MISSION_SET_CURRENT``, ``MISSION_ITEM(_INT)`` with ``current`` 2 or 3
+  (ArduPilot's guided go-to and altitude change; a mission upload passes) and ``SET_GPS_GLOBAL_ORIGIN`` (it would move the
   local frame, and with it the state, under the fence).
 
 A refused command is never forwarded: the sender gets a ``COMMAND_ACK`` with
-``MAV_RESULT_DENIED`` (:func:`denied_ack`) and both sides a ``STATUSTEXT``. The vehicle
+``MAV_RESULT_DENIED`` (a mission item a ``MISSION_ACK`` ``MAV_MISSION_DENIED``:
+:func:`denied_reply`) and both sides a ``STATUSTEXT``. The vehicle
 keeps flying its (filtered) setpoint stream: a refused command changes nothing on
 board, so it needs no hold. The policy holds whether or not the bridge is engaged.
 """
@@ -38,7 +40,11 @@ from rta_mavlink.setpoints import Home
 
 COMMAND_TYPES = ("COMMAND_LONG", "COMMAND_INT")
 # every type the policy decides on; SET_GPS_GLOBAL_ORIGIN moves the local frame under the fence (refused)
-POLICED_TYPES = (*COMMAND_TYPES, "SET_MODE", "MISSION_SET_CURRENT", "SET_GPS_GLOBAL_ORIGIN")
+# MISSION_ITEM(_INT) for ArduPilot's guided go-to (current = 2) and altitude change (current = 3)
+MISSION_ITEM_TYPES = ("MISSION_ITEM", "MISSION_ITEM_INT")
+POLICED_TYPES = (*COMMAND_TYPES, *MISSION_ITEM_TYPES, "SET_MODE", "MISSION_SET_CURRENT", "SET_GPS_GLOBAL_ORIGIN")
+GUIDED_GOTO, GUIDED_ALTITUDE = 2, 3  # MISSION_ITEM.current values ArduPilot flies at once in GUIDED
+FORCE_MAGIC = (21196.0, 2989.0)  # COMPONENT_ARM_DISARM param2: force (dis)arm in flight / force arm past checks
 
 M = mavlink
 # Commands that do not translate the vehicle: passed as they are.
@@ -188,11 +194,19 @@ def check(msg, vehicle: Vehicle) -> None:
         return
     if kind == "MISSION_SET_CURRENT":
         raise CommandRefused("motion_command", "MISSION_SET_CURRENT moves the vehicle along its mission")
+    if kind in MISSION_ITEM_TYPES:
+        if int(msg.current) in (GUIDED_GOTO, GUIDED_ALTITUDE):
+            raise CommandRefused("motion_command", f"{kind} with current={int(msg.current)} is ArduPilot's guided "
+                                                   "go-to / altitude change: it flies the vehicle there at once")
+        return  # a mission upload: flown only in AUTO or after MISSION_START, both refused
     if kind == "SET_GPS_GLOBAL_ORIGIN":
         raise CommandRefused("origin_change", "SET_GPS_GLOBAL_ORIGIN moves the local frame the fence and the state "
                                               "are in")
     command = int(msg.command)
     name = command_name(command)
+    if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and float(msg.param2) in FORCE_MAGIC:
+        raise CommandRefused("forced_arming", f"{name} forced (param2 {msg.param2:g}): a forced disarm in flight "
+                                              "drops the vehicle, a forced arm skips the autopilot's checks")
     if command in PASSED:
         return
     if command == mavlink.MAV_CMD_DO_SET_MODE:
@@ -218,7 +232,13 @@ def check(msg, vehicle: Vehicle) -> None:
                                              "vehicle (docs/mavlink.md)")
 
 
-def denied_ack(msg):
-    """The ``COMMAND_ACK`` (``MAV_RESULT_DENIED``) that tells the sender of ``msg`` it was refused."""
-    return mavlink.MAVLink_command_ack_message(int(msg.command), mavlink.MAV_RESULT_DENIED, 0, 0,
-                                               msg.get_srcSystem(), msg.get_srcComponent())
+def denied_reply(msg):
+    """What tells the sender of a refused ``msg`` so: a ``COMMAND_ACK`` ``MAV_RESULT_DENIED`` for a command, a
+    ``MISSION_ACK`` ``MAV_MISSION_DENIED`` for a mission item, None for the rest (they have no answer)."""
+    if msg.get_type() in COMMAND_TYPES:
+        return mavlink.MAVLink_command_ack_message(int(msg.command), mavlink.MAV_RESULT_DENIED, 0, 0,
+                                                   msg.get_srcSystem(), msg.get_srcComponent())
+    if msg.get_type() in MISSION_ITEM_TYPES:
+        return mavlink.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                   mavlink.MAV_MISSION_DENIED, int(msg.mission_type))
+    return None

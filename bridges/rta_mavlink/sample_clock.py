@@ -21,6 +21,10 @@ vehicle left long ago. :class:`SampleClock` judges each sample by its
   ``confirm`` s on both clocks: a lone replayed or a burst of old samples never
   qualifies.
 
+* **wrap**: ``time_boot_ms`` is a 32-bit counter (it wraps after 49.7 days); a sample
+  just past the wrap (the newest within 10 minutes before it, this one within 10 minutes
+  after) continues the timeline.
+
 Times are seconds of the caller's monotonic clock.
 """
 
@@ -28,6 +32,9 @@ from __future__ import annotations
 
 import collections
 import math
+
+WRAP_MS = 1 << 32  # time_boot_ms is a uint32
+NEAR_WRAP_MS = 600_000  # within 10 minutes of the wrap on both sides: the counter wrapped, not the vehicle rebooted
 
 
 class SampleClock:
@@ -41,6 +48,7 @@ class SampleClock:
         self._taken_at = -math.inf  # arrival of the newest sample taken
         self._offsets: collections.deque = collections.deque()  # (arrival, offset), offsets increasing: window minimum
         self._pending: tuple[int, float, int, float] | None = None  # a new timeline: first (ms, arrival), last (ms, arrival)
+        self._wraps = 0  # how often the uint32 counter wrapped in this timeline
         self.rejected = 0  # duplicates, out-of-order and unconfirmed restarts
         self.late = 0  # samples taken as older than their arrival by more than 1 ms
 
@@ -62,8 +70,16 @@ class SampleClock:
 
     def take(self, time_boot_ms: int, arrival: float) -> float | None:
         """The sample's time on the caller's clock (``arrival`` less its lateness), or None: not taken."""
-        ms = int(time_boot_ms)
-        if self.newest_ms is not None and ms <= self.newest_ms and not self._restart(ms, arrival):
+        raw = int(time_boot_ms)
+        newest = self.newest_ms
+        if newest is not None and newest % WRAP_MS >= WRAP_MS - NEAR_WRAP_MS and raw < NEAR_WRAP_MS \
+                and newest // WRAP_MS == self._wraps:
+            self._wraps += 1
+        wraps = self._wraps
+        if wraps and raw >= WRAP_MS - NEAR_WRAP_MS and newest is not None and newest % WRAP_MS < NEAR_WRAP_MS:
+            wraps -= 1  # a sample from just before the wrap, arriving after it: older, not 49 days newer
+        ms = raw + wraps * WRAP_MS
+        if newest is not None and ms <= newest and not self._restart(ms, arrival):
             self.rejected += 1
             return None
         self._pending = None

@@ -13,7 +13,8 @@ Which setpoints are filtered (``SET_POSITION_TARGET_LOCAL_NED`` and
 * **position**: position used, velocity and acceleration ignored.
 
 Other motion commands (``SET_ATTITUDE_TARGET``, ``SET_ACTUATOR_CONTROL_TARGET``,
-``MANUAL_CONTROL``, ``RC_CHANNELS_OVERRIDE``, …: :data:`UNFILTERED_CONTROL_TYPES`) are
+``MANUAL_CONTROL``, ``RC_CHANNELS_OVERRIDE``, ``TRAJECTORY_REPRESENTATION_*``, …:
+:data:`UNFILTERED_CONTROL_TYPES`) are
 refused (``unfiltered_control``). Anything else (some axes of a vector used and others not, force setpoints,
 position with velocity feed-forward, nothing translational at all), a frame
 not listed below, a non-finite field anywhere in the message, or a value out of
@@ -65,7 +66,9 @@ GLOBAL_TYPE = "SET_POSITION_TARGET_GLOBAL_INT"
 # Offboard messages that command the vehicle's motion some other way: the service cannot check them, so
 # they are refused (never forwarded; the bridge holds), not passed through unchecked.
 UNFILTERED_CONTROL_TYPES = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET", "MANUAL_CONTROL",
-                            "RC_CHANNELS_OVERRIDE", "MANUAL_SETPOINT")
+                            "RC_CHANNELS_OVERRIDE", "MANUAL_SETPOINT",
+                            # PX4's avoidance interface: trajectories its AUTO modes fly
+                            "TRAJECTORY_REPRESENTATION_WAYPOINTS", "TRAJECTORY_REPRESENTATION_BEZIER")
 FILTERED_TYPES = (LOCAL_TYPE, GLOBAL_TYPE, *UNFILTERED_CONTROL_TYPES)  # every type the bridge decides on
 
 FRAME_LOCAL_NED = 1
