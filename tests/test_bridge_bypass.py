@@ -377,7 +377,8 @@ def _vehicle(**kw):
     from rta_mavlink.commands import Vehicle
 
     base = dict(system=1, autopilot=M.MAV_AUTOPILOT_PX4, others=False, position=np.array([0.0, 0.0, -5.0]),
-                home=S.Home(47.0, 8.0, 488.0, (0.0, 0.0, 0.0)), path_check=geometry.path_checker(OPTIONS))
+                home=S.Home(47.0, 8.0, 488.0, (0.0, 0.0, 0.0)), path_check=geometry.path_checker(OPTIONS),
+                custom_mode=6 << 16)  # PX4 OFFBOARD
     return Vehicle(**{**base, **kw})
 
 
@@ -405,6 +406,14 @@ def _packed(msg, sysid=245):
     (_long(M.MAV_CMD_USER_1), dict(), "unlisted_command"),
     (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 2989), dict(), "forced_arming"),
     (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 0), dict(), None),
+    # arming in a mode that flies on its own (PX4 AUTO.TAKEOFF / AUTO.MISSION, ArduPilot AUTO) takes off by itself
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), dict(custom_mode=4 << 16 | 2 << 24), "motion_mode"),
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), dict(custom_mode=4 << 16 | 4 << 24), "motion_mode"),
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), dict(custom_mode=3, autopilot=M.MAV_AUTOPILOT_ARDUPILOTMEGA),
+     "motion_mode"),
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), dict(custom_mode=None), "motion_mode"),
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), dict(custom_mode=4 << 16 | 3 << 24), None),  # HOLD
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), dict(custom_mode=4, autopilot=M.MAV_AUTOPILOT_ARDUPILOTMEGA), None),
     (M.MAVLink_mission_item_int_message(1, 1, 0, 6, 16, 3, 1, 0, 0, 0, 0, 0, 0, 80.0, 0), dict(), "motion_command"),
     (M.MAVLink_set_gps_global_origin_message(1, 474077420, 85455940, 488000), dict(), "origin_change"),
 ])

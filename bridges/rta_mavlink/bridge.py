@@ -251,7 +251,8 @@ class Bridge:
         hb = self.state.heartbeat
         vehicle = C.Vehicle(self.state.system, hb.autopilot if hb is not None else None, self.state.foreign > 0,
                             None if (x := self.state.fresh_state()) is None else x[:3], self.state.home,
-                            self.path_check, int(self.options.scenario_options.get("n_vehicles", 1)))
+                            self.path_check, int(self.options.scenario_options.get("n_vehicles", 1)),
+                            hb.custom_mode if hb is not None else None)
         try:
             C.check(msg, vehicle)
         except C.CommandRefused as exc:

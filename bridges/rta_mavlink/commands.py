@@ -7,7 +7,8 @@ how fast. None of that is decided by the RTA service, so it must not pass unchec
 The policy is an **allowlist** (fail closed: a command this module does not list, or
 one the dialect does not know, is refused):
 
-* passed unchanged: arming and disarming (not forced), requests for messages and information,
+* passed unchanged: disarming and arming (not forced; arming only in a mode that does
+  not fly on its own: not PX4 AUTO.* but HOLD, not ArduPilot AUTO, RTL, …), requests for messages and information,
   message intervals, calibration and storage, camera, gimbal, video, logging, payload
   and yaw-only commands (:data:`PASSED`: none of them translates the vehicle);
 * checked: ``MAV_CMD_DO_SET_MODE`` and ``SET_MODE`` pass only into a mode whose motion
@@ -90,6 +91,9 @@ MOTION = frozenset({
 # Modes whose motion is the bridge's setpoint stream or a stop.
 PX4_MODES = {(6, 0): "OFFBOARD", (4, 3): "HOLD"}  # (main, sub) of px4_custom_mode.h; AUTO.LOITER is HOLD
 ARDUPILOT_MODES = {4: "GUIDED", 5: "LOITER", 17: "BRAKE"}  # ArduCopter custom_mode numbers
+# ArduCopter modes that fly on their own once armed: AUTO, RTL, CIRCLE, LAND, FLIP, THROW, AVOID_ADSB,
+# SMART_RTL, FOLLOW, ZIGZAG, AUTO_RTL (PX4: every AUTO mode but LOITER, see _flies_on_its_own)
+ARDUPILOT_SELF_FLYING = frozenset({3, 6, 7, 9, 14, 18, 19, 21, 23, 24, 27})
 
 
 class CommandRefused(ValueError):
@@ -111,6 +115,7 @@ class Vehicle:
     home: Home | None
     path_check: Callable[[np.ndarray, np.ndarray], str | None] | None  # the static safe set (geometry.py)
     n_vehicles: int = 1  # vehicles in the service's scenario
+    custom_mode: int | None = None  # HEARTBEAT.custom_mode: the mode it is in now (None: no heartbeat)
 
 
 def command_name(command: int) -> str:
@@ -150,6 +155,17 @@ def mode_refusal(base_mode: int, custom_mode: int, vehicle: Vehicle, what: str =
                                             "BRAKE (17) pass the bridge (the others fly without the RTA's check)")
     raise CommandRefused("unknown_autopilot", f"{what}: the autopilot's kind ({vehicle.autopilot}) is not PX4 or "
                                               "ArduPilot, so its mode numbers cannot be checked")
+
+
+def _flies_on_its_own(vehicle: Vehicle) -> str | None:
+    """Why arming now would fly the vehicle without a setpoint (its current mode), or None."""
+    custom = vehicle.custom_mode
+    if custom is None or vehicle.autopilot not in (mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA):
+        return f"the vehicle's mode is not known (autopilot {vehicle.autopilot}, mode {custom})"
+    if vehicle.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+        main, sub = (custom >> 16) & 0xFF, (custom >> 24) & 0xFF
+        return f"PX4 mode AUTO.{sub} flies on its own once armed" if main == 4 and sub != 3 else None
+    return f"ArduPilot mode {custom} flies on its own once armed" if custom in ARDUPILOT_SELF_FLYING else None
 
 
 def takeoff_target(msg, vehicle: Vehicle) -> np.ndarray:
@@ -207,6 +223,10 @@ def check(msg, vehicle: Vehicle) -> None:
     if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and float(msg.param2) in FORCE_MAGIC:
         raise CommandRefused("forced_arming", f"{name} forced (param2 {msg.param2:g}): a forced disarm in flight "
                                               "drops the vehicle, a forced arm skips the autopilot's checks")
+    if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and float(msg.param1) != 0.0:
+        why = _flies_on_its_own(vehicle)  # arming in AUTO.TAKEOFF or a mission mode takes off by itself
+        if why is not None:
+            raise CommandRefused("motion_mode", f"{name} (arm): {why}; switch to OFFBOARD/GUIDED or HOLD first")
     if command in PASSED:
         return
     if command == mavlink.MAV_CMD_DO_SET_MODE:
