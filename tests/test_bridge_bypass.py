@@ -240,6 +240,25 @@ def test_avoidance_trajectories_are_refused(rig):
         time.sleep(0.02)
 
 
+@pytest.mark.parametrize("bits", [0x1000, 0x2000, 0x3000, 0x4000, 0x8000])
+def test_setpoints_with_undefined_type_mask_bits_are_refused(rig, bits):
+    """Defect: type_mask bits above YAW_RATE_IGNORE were ignored by the bridge and forwarded: PX4 read 0x1000,
+    0x2000, 0x3000 and 0x4000 as take-off, land, loiter and idle setpoints (flown by its own logic)."""
+    msg = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, M.MAV_FRAME_LOCAL_NED, VEL | bits, 0, 0, -30.0,
+                                                          0.3, 0, 0, 0, 0, 0, 0, 0)
+    before = rig.bridge.counters.refused["unknown_mask_bits"]
+    since = time.monotonic()
+    for _ in range(3):
+        rig.offboard.send(msg)
+        time.sleep(0.02)
+    time.sleep(0.1)
+    assert [m for m in rig.autopilot.messages(S.LOCAL_TYPE, since) if m.type_mask & bits] == []
+    assert rig.bridge.counters.refused["unknown_mask_bits"] == before + 3
+    for _ in range(5):  # a valid stream again (the refusal holds)
+        rig.offboard.send(velocity(0.0))
+        time.sleep(0.02)
+
+
 def test_non_motion_commands_still_pass_unchanged(rig):
     """The other side: arming, requests, OFFBOARD/HOLD and a take-off into the safe set pass byte for byte."""
     up = [_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), _long(M.MAV_CMD_REQUEST_MESSAGE, 242),

@@ -16,7 +16,8 @@ Other motion commands (``SET_ATTITUDE_TARGET``, ``SET_ACTUATOR_CONTROL_TARGET``,
 ``MANUAL_CONTROL``, ``RC_CHANNELS_OVERRIDE``, ``TRAJECTORY_REPRESENTATION_*``, …:
 :data:`UNFILTERED_CONTROL_TYPES`) are
 refused (``unfiltered_control``). Anything else (some axes of a vector used and others not, force setpoints,
-position with velocity feed-forward, nothing translational at all), a frame
+position with velocity feed-forward, nothing translational at all, a bit
+``POSITION_TARGET_TYPEMASK`` does not define), a frame
 not listed below, a non-finite field anywhere in the message, or a value out of
 :class:`Limits` is **refused**: :class:`SetpointRefused` names why, and the bridge
 forwards nothing of it (it holds instead). Yaw and yaw-rate fields pass as they are.
@@ -60,6 +61,9 @@ ACC_BITS = 0b111000000
 FORCE_BIT = 512
 YAW_IGNORE = 1024
 YAW_RATE_IGNORE = 2048
+# every bit POSITION_TARGET_TYPEMASK defines; above them PX4 read 0x1000 / 0x2000 / 0x3000 / 0x4000 as take-off,
+# land, loiter and idle setpoints (its old setpoint types): a mask with any other bit is refused
+KNOWN_MASK_BITS = POS_BITS | 0b000111000 | 0b111000000 | 512 | YAW_IGNORE | YAW_RATE_IGNORE
 
 LOCAL_TYPE = "SET_POSITION_TARGET_LOCAL_NED"
 GLOBAL_TYPE = "SET_POSITION_TARGET_GLOBAL_INT"
@@ -133,6 +137,10 @@ def _usage(mask: int, bits: int, what: str) -> bool:
 
 def kind_of(mask: int) -> str:
     """``velocity``, ``acceleration`` or ``position`` from a ``type_mask`` (refused otherwise)."""
+    if mask & ~KNOWN_MASK_BITS:
+        raise SetpointRefused("unknown_mask_bits", f"type_mask {mask:#06x} sets bits {mask & ~KNOWN_MASK_BITS:#06x} "
+                                                   "that MAVLink does not define (PX4 read 0x1000-0x4000 as take-off, "
+                                                   "land, loiter, idle): send only the defined bits")
     if mask & FORCE_BIT:
         raise SetpointRefused("force", f"type_mask {mask:#06x} sets FORCE: force setpoints are not filtered")
     pos, vel, acc = _usage(mask, POS_BITS, "position"), _usage(mask, VEL_BITS, "velocity"), _usage(mask, ACC_BITS, "acceleration")
