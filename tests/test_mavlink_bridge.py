@@ -233,15 +233,17 @@ def _position(n, e, d):
                                                                  n, e, d, 0, 0, 0, 0, 0, 0, 0, 0)
 
 
-def test_position_setpoints_forwarded_only_on_a_clear_path(rig):
+def test_position_setpoints_become_the_filtered_velocity_toward_them(rig):
     gcs, autopilot, br = rig
-    # the rig's vehicle hovers near (-10, 10, -5): a short hop in the open passes as it is
+    # the rig's vehicle hovers near (-10, 10, -5): even a short hop in the open is not forwarded as it is (the
+    # autopilot's position controller would fly it at its own speed), but as the decided velocity toward it
     t = time.monotonic()
     for _ in range(5):
         gcs.send(_position(-10.0, 9.0, -5.0))
         time.sleep(0.02)
-    got = autopilot.wait_for(lambda m: m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and m.type_mask == POSITION_MASK)
-    assert (got.x, got.y, got.z) == (-10.0, 9.0, -5.0)
+    got = autopilot.wait_for(lambda m: m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and m.vy < -1e-3)
+    assert got.type_mask & 0b111 == 0b111 and got.type_mask & 0b111000 == 0  # velocity used, position ignored
+    assert not [m for m in _setpoints(autopilot, t) if m.type_mask == POSITION_MASK]
     # a target whose straight path crosses the keep-out at (8, 0): replaced by a filtered velocity setpoint
     t = time.monotonic()
     for _ in range(10):

@@ -95,13 +95,18 @@ class OffboardScript:
             self._stop.wait(1.0)
 
     def wait_vehicle(self, timeout: float = 10.0) -> np.ndarray:
-        """The first state heard (raises TimeoutError)."""
+        """The first state heard, once the vehicle's HEARTBEAT has come too (raises TimeoutError): as a ground
+        station does, commands wait for the heartbeat (a bridge refuses mode changes until it has seen it)."""
         end = time.monotonic() + timeout
         with self._cv:
-            while self.x is None:
+            while self.x is None or not self._heard_heartbeat():
                 if not self._cv.wait(max(0.0, end - time.monotonic())) and time.monotonic() >= end:
-                    raise TimeoutError(f"no LOCAL_POSITION_NED within {timeout} s")
+                    what = "LOCAL_POSITION_NED" if self.x is None else f"HEARTBEAT of system {self.target[0]}"
+                    raise TimeoutError(f"no {what} within {timeout} s")
             return self.x.copy()
+
+    def _heard_heartbeat(self) -> bool:
+        return any(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == self.target[0] for m in self.received)
 
     def command(self, command: int, *params: float, timeout: float = 3.0) -> int:
         """A COMMAND_LONG and its COMMAND_ACK result (raises TimeoutError)."""
