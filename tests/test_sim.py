@@ -77,36 +77,57 @@ def test_batch_matches_single_runs():
 
 
 class _ForcedFallback:
-    """An inspection filter whose decision fails for the deputies in ``failing`` (by their first block)."""
+    """An inspection filter whose decision fails for the deputies where ``need`` (a bool per deputy) is set."""
 
     supports_deferred_fallback = True
 
-    def __init__(self, filt, failing):
-        self.filt, self.failing = filt, jax.numpy.asarray(failing)
+    def __init__(self, filt, need):
+        self.filt, self.need = filt, need
 
     def step(self, state, x, u_des, dt, p, defer_fallback=False):
         u, state, info = self.filt.step(state, x, u_des, dt, p, defer_fallback=defer_fallback)
-        return u, state, info._replace(fallback=info.fallback | jax.numpy.any(self.failing == p["perm"][0] // 6))
+        return u, state, info._replace(fallback=info.fallback | self.need[p["perm"][0] // 6])
 
     def fallback_action(self, state, x, p):
         return self.filt.fallback_action(state, x, p)
 
 
+N_FALLBACK = 10
+
+
+@pytest.fixture(scope="module")
+def forced_fallback():
+    """The scan's step with the failing deputies as an input (one compile for every case), and the
+    reference: each deputy's deferred step and its backup, vmapped over every deputy."""
+    sc = get_scenario("inspection", deputies=N_FALLBACK)
+    filt = sc.make_filter(sc.agents[0])
+    x, fs = jax.numpy.asarray(sc.initial_state()), _stack_states(filt, N_FALLBACK)
+
+    @jax.jit
+    def forced_step(x, fs, need):
+        step, _ = make_step(sc, _ForcedFallback(filt, need), sc.dt)
+        return step(x, fs, 0)
+
+    def reference(x, fs, U_des):  # eager: about as fast as compiling it, for the three calls
+        P = sc.stacked_params()
+        u0, fs0, info0 = jax.vmap(lambda s, u, p: filt.step(s, x, u, sc.dt, p, defer_fallback=True))(fs, U_des, P)
+        Ub, fsb, mode_b = jax.vmap(filt.fallback_action, in_axes=(0, None, 0))(fs0, x, P)
+        return u0, fs0, info0, Ub, fsb, mode_b
+
+    return x, fs, forced_step, reference
+
+
 @pytest.mark.parametrize("failing", [[], [3], [0, 2, 3, 4, 5, 6, 7, 8, 9]])
-def test_scan_fallback_only_for_failing_agents(failing):
+def test_scan_fallback_only_for_failing_agents(forced_fallback, failing):
     """The scan evaluates the backup for the failing agents only, in batches of FALLBACK_BATCH:
     the same actions, modes and states as the backup vmapped over every agent and picked."""
-    N = 10
+    N = N_FALLBACK
     assert len(failing) <= N and FALLBACK_BATCH < 9  # the last case needs two batches
-    sc = get_scenario("inspection", deputies=N)
-    filt = _ForcedFallback(sc.make_filter(sc.agents[0]), failing)
-    step, P = make_step(sc, filt, sc.dt)
-    x, fs = jax.numpy.asarray(sc.initial_state()), _stack_states(filt.filt, N)
-    _, fs1, (_, U, U_des, info) = jax.jit(step)(x, fs, 0)
+    x, fs, forced_step, reference = forced_fallback
     need = np.isin(np.arange(N), failing)
+    _, fs1, (_, U, U_des, info) = forced_step(x, fs, need)
     np.testing.assert_array_equal(np.asarray(info.fallback), need)
-    u0, fs0, info0 = jax.vmap(lambda s, u, p: filt.filt.step(s, x, u, sc.dt, p, defer_fallback=True))(fs, U_des, P)
-    Ub, fsb, mode_b = jax.vmap(filt.fallback_action, in_axes=(0, None, 0))(fs0, x, P)
+    u0, fs0, info0, Ub, fsb, mode_b = reference(x, fs, U_des)
     np.testing.assert_allclose(np.asarray(U), np.where(need[:, None], Ub, u0), rtol=0, atol=1e-12)
     np.testing.assert_array_equal(np.asarray(info.mode), np.where(need, mode_b, info0.mode))
     moved = np.asarray(jax.vmap(is_intervening)(U, U_des))

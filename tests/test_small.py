@@ -90,15 +90,19 @@ def test_rewrite_keeps_values_gradients_and_transforms():
     M = rng.normal(size=(4, 6))
     vg = jax.value_and_grad(user_function)
     fast = unroll_small_reductions(vg)
+    # the reference is the same user code jitted without the rewrite: run eagerly, its fori_loop and
+    # cond are traced again on every call (about a second each on two loaded cores, 40 s for this test)
+    ref, fast_jit = jax.jit(vg), jax.jit(fast)
     for x in rng.normal(size=(20, 6)):
-        (v0, g0), (v1, g1) = vg(x, M), jax.jit(fast)(x, M)
+        (v0, g0), (v1, g1) = ref(x, M), fast_jit(x, M)
         np.testing.assert_allclose(v1, v0, rtol=1e-12)
         np.testing.assert_allclose(g1, g0, rtol=1e-11, atol=1e-12)
     xs = rng.normal(size=(5, 6))
-    np.testing.assert_allclose(jax.vmap(fast, in_axes=(0, None))(xs, M)[1], jax.vmap(vg, in_axes=(0, None))(xs, M)[1], rtol=1e-11)
+    batched = jax.jit(jax.vmap(fast, in_axes=(0, None)))(xs, M)[1]
+    np.testing.assert_allclose(batched, jax.jit(jax.vmap(vg, in_axes=(0, None)))(xs, M)[1], rtol=1e-11)
     # differentiating the rewritten function still works (second derivatives of the user code)
-    h0 = jax.hessian(user_function)(xs[0], M)
-    h1 = jax.hessian(lambda x: unroll_small_reductions(user_function)(x, M))(xs[0])
+    h0 = jax.jit(jax.hessian(user_function))(xs[0], M)
+    h1 = jax.jit(jax.hessian(lambda x, M: unroll_small_reductions(user_function)(x, M)))(xs[0], M)
     np.testing.assert_allclose(h1, h0, rtol=1e-9, atol=1e-10)
 
 
@@ -169,7 +173,8 @@ def test_rewrite_passes_through_solves_custom_derivatives_and_batched_contractio
     rng = np.random.default_rng(3)
     M = rng.normal(size=(3, 3))
     both = lambda x, M: (fn(x, M), jax.jacfwd(fn)(x, M))  # noqa: E731  (forward mode: the while loop)
+    ref, fast = jax.jit(both), jax.jit(unroll_small_reductions(both))  # compiled once, not traced per point
     for x in rng.normal(size=(5, 6)):
-        (v0, g0), (v1, g1) = both(x, M), jax.jit(unroll_small_reductions(both))(x, M)
+        (v0, g0), (v1, g1) = ref(x, M), fast(x, M)
         np.testing.assert_allclose(v1, v0, rtol=1e-12)
         np.testing.assert_allclose(g1, g0, rtol=1e-10, atol=1e-12)
