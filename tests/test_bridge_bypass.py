@@ -10,7 +10,7 @@ The pure parts (the command policy, the sample clock) are tested without process
 
 from __future__ import annotations
 
-import math
+import struct
 import time
 
 import numpy as np
@@ -257,6 +257,25 @@ def test_setpoints_with_undefined_type_mask_bits_are_refused(rig, bits):
     for _ in range(5):  # a valid stream again (the refusal holds)
         rig.offboard.send(velocity(0.0))
         time.sleep(0.02)
+
+
+def test_a_message_the_dialect_does_not_know_is_not_forwarded(rig):
+    """Defect: a message id outside the bridge's dialect went to the autopilot unread, whatever it commands:
+    PX4's SET_VELOCITY_LIMITS (354, its development dialect) raises the speeds the vehicle may fly."""
+    from rta_mavlink.mavlink_io import frame
+
+    assert 354 not in M.mavlink_map
+    limits = frame(354, 9, 245, 190, struct.pack("<fff", 30.0, 10.0, 3.0), 0)
+    before = rig.bridge.counters.refused["unknown_message"]
+    since = time.monotonic()
+    with rig.offboard._send_lock:
+        rig.offboard.conn.write(limits)
+    end = time.monotonic() + 2
+    while rig.bridge.counters.refused["unknown_message"] == before and time.monotonic() < end:
+        time.sleep(0.01)
+    time.sleep(0.05)
+    assert rig.bridge.counters.refused["unknown_message"] == before + 1
+    assert [m for m in rig.autopilot.messages(since=since) if m.get_type().startswith("UNKNOWN_")] == []
 
 
 def test_non_motion_commands_still_pass_unchanged(rig):

@@ -215,7 +215,7 @@ class Bridge:
             if msg is not None:
                 if self.options.filter_setpoints and msg.get_type() in S.FILTERED_TYPES:
                     self._on_setpoint(msg, time.perf_counter())
-                elif self.options.filter_setpoints and msg.get_type() in C.POLICED_TYPES:
+                elif self.options.filter_setpoints and C.policed(msg.get_type()):
                     self._on_command(msg)
                 elif self.autopilot.forward(msg):
                     self.counters.forwarded["offboard->autopilot"] += 1

@@ -16,7 +16,8 @@ one the dialect does not know, is refused):
   ArduPilot GUIDED, LOITER and BRAKE; the autopilot's kind from its HEARTBEAT);
   ``MAV_CMD_NAV_TAKEOFF`` (``COMMAND_LONG``) passes only straight up to a target inside
   the static safe set (:func:`takeoff_target`);
-* refused, everything else; among them, by name, every ``MAV_CMD_NAV_*`` command,
+* refused, everything else, and every message id the dialect does not know (it
+  could command anything: PX4's ``SET_VELOCITY_LIMITS``, 354, is not in ``ardupilotmega``); among them, by name, every ``MAV_CMD_NAV_*`` command,
   :data:`MOTION`, ``MISSION_SET_CURRENT``, ``MISSION_ITEM(_INT)`` with ``current`` 2 or 3
   (ArduPilot's guided go-to and altitude change; a mission upload passes) and ``SET_GPS_GLOBAL_ORIGIN`` (it would move the
   local frame, and with it the state, under the fence).
@@ -44,6 +45,14 @@ COMMAND_TYPES = ("COMMAND_LONG", "COMMAND_INT")
 # MISSION_ITEM(_INT) for ArduPilot's guided go-to (current = 2) and altitude change (current = 3)
 MISSION_ITEM_TYPES = ("MISSION_ITEM", "MISSION_ITEM_INT")
 POLICED_TYPES = (*COMMAND_TYPES, *MISSION_ITEM_TYPES, "SET_MODE", "MISSION_SET_CURRENT", "SET_GPS_GLOBAL_ORIGIN")
+UNKNOWN_PREFIX = "UNKNOWN_"  # pymavlink's type for a message id its dialect does not know
+
+
+def policed(kind: str) -> bool:
+    """Whether a message of type ``kind`` from the offboard side goes through :func:`check`."""
+    return kind in POLICED_TYPES or kind.startswith(UNKNOWN_PREFIX)
+
+
 GUIDED_GOTO, GUIDED_ALTITUDE = 2, 3  # MISSION_ITEM.current values ArduPilot flies at once in GUIDED
 FORCE_MAGIC = (21196.0, 2989.0)  # COMPONENT_ARM_DISARM param2: force (dis)arm in flight / force arm past checks
 
@@ -204,6 +213,10 @@ def takeoff_target(msg, vehicle: Vehicle) -> np.ndarray:
 def check(msg, vehicle: Vehicle) -> None:
     """Returns when ``msg`` (a :data:`POLICED_TYPES` message) may be forwarded; raises :class:`CommandRefused`."""
     kind = msg.get_type()
+    if kind.startswith(UNKNOWN_PREFIX):
+        raise CommandRefused("unknown_message", f"message id {kind[len(UNKNOWN_PREFIX):]} is not in the bridge's "
+                                                "dialect (ardupilotmega, with common): what it commands cannot be told "
+                                                "(e.g. PX4's SET_VELOCITY_LIMITS, 354)")
     if kind == "SET_MODE":
         _addressed_to_this(msg, vehicle, "SET_MODE")
         mode_refusal(msg.base_mode, msg.custom_mode, vehicle, "SET_MODE")
