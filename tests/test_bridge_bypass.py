@@ -450,6 +450,10 @@ def _packed(msg, sysid=245):
     (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), dict(custom_mode=3, autopilot=M.MAV_AUTOPILOT_ARDUPILOTMEGA),
      "motion_mode"),
     (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), dict(custom_mode=None), "motion_mode"),
+    # arming is checked by this vehicle's mode: another system's, or a broadcast among several, is refused
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=2), dict(), "wrong_target"),
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=0), dict(others=True), "broadcast"),
+    (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=0), dict(), None),
     (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), dict(custom_mode=4 << 16 | 3 << 24), None),  # HOLD
     (_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), dict(custom_mode=4, autopilot=M.MAV_AUTOPILOT_ARDUPILOTMEGA), None),
     (M.MAVLink_mission_item_int_message(1, 1, 0, 6, 16, 3, 1, 0, 0, 0, 0, 0, 0, 80.0, 0), dict(), "motion_command"),

@@ -237,6 +237,7 @@ def check(msg, vehicle: Vehicle) -> None:
         raise CommandRefused("forced_arming", f"{name} forced (param2 {msg.param2:g}): a forced disarm in flight "
                                               "drops the vehicle, a forced arm skips the autopilot's checks")
     if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and float(msg.param1) != 0.0:
+        _addressed_to_this(msg, vehicle, f"{name} (arm)")  # checked by this vehicle's mode: for it alone
         why = _flies_on_its_own(vehicle)  # arming in AUTO.TAKEOFF or a mission mode takes off by itself
         if why is not None:
             raise CommandRefused("motion_mode", f"{name} (arm): {why}; switch to OFFBOARD/GUIDED or HOLD first")
