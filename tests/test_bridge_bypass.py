@@ -278,6 +278,28 @@ def test_a_message_the_dialect_does_not_know_is_not_forwarded(rig):
     assert [m for m in rig.autopilot.messages(since=since) if m.get_type().startswith("UNKNOWN_")] == []
 
 
+def test_external_position_estimates_are_refused_by_default(rig):
+    """Defect: VISION_POSITION_ESTIMATE / ODOMETRY / GPS_INPUT from the offboard side went to the autopilot,
+    whose estimator fuses them: a false position moves the vehicle's (and the RTA's) idea of where it is,
+    and the vehicle with it, under the fence."""
+    fake = [M.MAVLink_vision_position_estimate_message(0, 30.0, 0.0, -5.0, 0.0, 0.0, 0.0),
+            M.MAVLink_odometry_message(0, 1, 12, 30.0, 0.0, -5.0, [1.0, 0, 0, 0], 0, 0, 0, 0, 0, 0, [NAN] * 21,
+                                       [NAN] * 21),
+            M.MAVLink_gps_input_message(0, 0, 0, 0, 0, 3, 474077420, 85455940, 500.0, 1.0, 1.0, 0, 0, 0, 0.5,
+                                        0.5, 0.5, 12)]
+    before = rig.bridge.counters.refused["external_estimate"]
+    since = time.monotonic()
+    for m in fake:
+        rig.offboard.send(m)
+    end = time.monotonic() + 2
+    while rig.bridge.counters.refused["external_estimate"] < before + 3 and time.monotonic() < end:
+        time.sleep(0.01)
+    time.sleep(0.05)
+    assert rig.bridge.counters.refused["external_estimate"] == before + 3
+    kinds = {m.get_type() for m in fake}
+    assert [m for m in rig.autopilot.messages(since=since) if m.get_type() in kinds] == []
+
+
 def test_non_motion_commands_still_pass_unchanged(rig):
     """The other side: arming, requests, OFFBOARD/HOLD and a take-off into the safe set pass byte for byte."""
     up = [_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), _long(M.MAV_CMD_REQUEST_MESSAGE, 242),
@@ -488,6 +510,17 @@ def test_every_dialect_command_has_a_verdict_and_motion_is_never_passed():
     assert (denied.command, denied.result, denied.target_system, denied.target_component) == (
         M.MAV_CMD_DO_REPOSITION, M.MAV_RESULT_DENIED, 245, 190)
     assert C.denied_reply(_packed(M.MAVLink_set_mode_message(1, 1, 0))) is None
+
+
+def test_estimates_pass_only_when_opted_in():
+    from rta_mavlink import commands as C
+
+    msg = _packed(M.MAVLink_vision_position_estimate_message(0, 1.0, 2.0, -5.0, 0.0, 0.0, 0.0))
+    C.check(msg, _vehicle(), pass_estimates=True)
+    with pytest.raises(C.CommandRefused) as e:
+        C.check(msg, _vehicle())
+    assert e.value.reason == "external_estimate"
+    assert all(C.policed(k) for k in C.ESTIMATE_TYPES) and not C.policed("PARAM_SET")
 
 
 def test_addressing_of_setpoints():

@@ -92,6 +92,7 @@ class BridgeOptions:
     ready_timeout: float = 30.0
     zenoh_config: str | None = None  # a Zenoh json5 file as the session's base (user/password, TLS; docs/deploy.md)
     filter_setpoints: bool = True  # False: a plain proxy (the latency benchmark's baseline), nothing decided
+    pass_estimates: bool = False  # opt-in: offboard VIO/mocap/GPS estimates pass (rta_mavlink.commands.ESTIMATE_TYPES)
     scenario_options: dict = field(default_factory=dict)  # the service's [scenario] options (fence, keep-outs)
 
 
@@ -254,7 +255,7 @@ class Bridge:
                             self.path_check, int(self.options.scenario_options.get("n_vehicles", 1)),
                             hb.custom_mode if hb is not None else None)
         try:
-            C.check(msg, vehicle)
+            C.check(msg, vehicle, self.options.pass_estimates)
         except C.CommandRefused as exc:
             self.counters.refused[exc.reason] += 1
             what = C.command_name(msg.command) if msg.get_type() in C.COMMAND_TYPES else msg.get_type()

@@ -16,6 +16,9 @@ one the dialect does not know, is refused):
   ArduPilot GUIDED, LOITER and BRAKE; the autopilot's kind from its HEARTBEAT);
   ``MAV_CMD_NAV_TAKEOFF`` (``COMMAND_LONG``) passes only straight up to a target inside
   the static safe set (:func:`takeoff_target`);
+* refused unless opted in (``pass_estimates``): external estimates and sensor data the
+  autopilot fuses into its position, velocity or height (:data:`ESTIMATE_TYPES`: vision,
+  mocap, odometry, ``GPS_INPUT``, RTK corrections, flow, range, HIL);
 * refused, everything else, and every message id the dialect does not know (it
   could command anything: PX4's ``SET_VELOCITY_LIMITS``, 354, is not in ``ardupilotmega``); among them, by name, every ``MAV_CMD_NAV_*`` command,
   :data:`MOTION`, ``MISSION_SET_CURRENT``, ``MISSION_ITEM(_INT)`` with ``current`` 2 or 3
@@ -46,11 +49,18 @@ COMMAND_TYPES = ("COMMAND_LONG", "COMMAND_INT")
 MISSION_ITEM_TYPES = ("MISSION_ITEM", "MISSION_ITEM_INT")
 POLICED_TYPES = (*COMMAND_TYPES, *MISSION_ITEM_TYPES, "SET_MODE", "MISSION_SET_CURRENT", "SET_GPS_GLOBAL_ORIGIN")
 UNKNOWN_PREFIX = "UNKNOWN_"  # pymavlink's type for a message id its dialect does not know
+# What the autopilot fuses into its position, velocity or height estimate: from the offboard side they would move
+# the vehicle's own idea of where it is (and the state the RTA decides with) under the fence. Refused unless the
+# bridge is told they come from a trusted source (BridgeOptions.pass_estimates: a VIO or mocap companion).
+ESTIMATE_TYPES = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "VICON_POSITION_ESTIMATE",
+                  "GLOBAL_VISION_POSITION_ESTIMATE", "ODOMETRY", "ATT_POS_MOCAP", "GPS_INPUT", "GPS_RTCM_DATA",
+                  "GPS_INJECT_DATA", "OPTICAL_FLOW", "DISTANCE_SENSOR", "HIL_STATE", "HIL_STATE_QUATERNION",
+                  "HIL_SENSOR", "HIL_GPS", "HIL_OPTICAL_FLOW")
 
 
 def policed(kind: str) -> bool:
     """Whether a message of type ``kind`` from the offboard side goes through :func:`check`."""
-    return kind in POLICED_TYPES or kind.startswith(UNKNOWN_PREFIX)
+    return kind in POLICED_TYPES or kind in ESTIMATE_TYPES or kind.startswith(UNKNOWN_PREFIX)
 
 
 GUIDED_GOTO, GUIDED_ALTITUDE = 2, 3  # MISSION_ITEM.current values ArduPilot flies at once in GUIDED
@@ -210,9 +220,15 @@ def takeoff_target(msg, vehicle: Vehicle) -> np.ndarray:
     return target
 
 
-def check(msg, vehicle: Vehicle) -> None:
-    """Returns when ``msg`` (a :data:`POLICED_TYPES` message) may be forwarded; raises :class:`CommandRefused`."""
+def check(msg, vehicle: Vehicle, pass_estimates: bool = False) -> None:
+    """Returns when ``msg`` (a message :func:`policed` names) may be forwarded; raises :class:`CommandRefused`.
+    ``pass_estimates``: :data:`ESTIMATE_TYPES` pass (an explicit opt-in for a trusted estimate source)."""
     kind = msg.get_type()
+    if kind in ESTIMATE_TYPES:
+        if pass_estimates:
+            return
+        raise CommandRefused("external_estimate", f"{kind} would move the autopilot's own estimate of where the "
+                                                  "vehicle is; pass estimates only from a trusted source (pass_estimates)")
     if kind.startswith(UNKNOWN_PREFIX):
         raise CommandRefused("unknown_message", f"message id {kind[len(UNKNOWN_PREFIX):]} is not in the bridge's "
                                                 "dialect (ardupilotmega, with common): what it commands cannot be told "
