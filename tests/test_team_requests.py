@@ -180,6 +180,24 @@ def test_per_agent_errors_leave_the_others_decided(fresh, scenario):
     assert same_decision(own["agents"]["deputy3"], single(sh, "deputy3", 6, 0.0, x, u["deputy3"]))
 
 
+def test_entries_the_batch_check_hands_to_the_one_by_one_check(fresh, scenario):
+    """The entries are checked in one numpy pass; what that pass cannot judge alone (a bool, an
+    integer beyond float64 that breaks the whole pass) gets the one-by-one check's error, and the
+    others are still decided exactly as single requests (integers are numbers)."""
+    th, sh = fresh
+    x, u = next(iter(states(scenario, 1)))
+    entries = {"deputy1": {"u_des": [True, 0.0, 0.0]},
+               "deputy2": {"u_des": [10**320, 0.0, 0.0]},
+               "deputy3": {"u_des": [0, 1, -1]},
+               "deputy4": {"u_des": u["deputy4"].tolist(), "note": "extra keys are ignored"}}
+    got = team(th, team_body(4, 0.0, x, entries, raw=True))["agents"]
+    assert (got["deputy1"]["error"], got["deputy2"]["error"]) == (P.E_TYPE, P.E_TYPE)
+    assert "u_des[0]" in got["deputy1"]["message"] and "beyond float64" in got["deputy2"]["message"]
+    assert same_decision(got["deputy3"], single(sh, "deputy3", 4, 0.0, x, np.array([0.0, 1.0, -1.0])))
+    assert same_decision(got["deputy4"], single(sh, "deputy4", 4, 0.0, x, u["deputy4"]))
+    assert th.agents["deputy1"].error_codes[P.E_TYPE] == 1 and th.agents["deputy1"].requests == 0
+
+
 def _spoil(msg: dict, what: str) -> None:
     if what == "no agents":
         del msg["agents"]

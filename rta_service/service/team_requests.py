@@ -38,7 +38,6 @@ in the host's agent order (one order for every team request; the other paths tak
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import threading
@@ -54,6 +53,7 @@ from rta_service.service.fail_safe import control_bounds
 
 log = logging.getLogger("rta_service.service")
 
+_PLAIN_NUMBERS = frozenset((float, int))  # exact types, as protocol.get_vector checks (bool is not a number)
 OP_TEAM = "team"  # the audit records' op for a team request's decisions
 AGENTS_MAX = 4096  # entries a team request may name (more: the whole request is out_of_range)
 FALLBACK_NONFINITE = "nonfinite"  # the fallback of a fail-safe answered for a non-finite u_des
@@ -156,6 +156,7 @@ class TeamRequests:
         self._lock = threading.Lock()
         self._bounds: dict[str, tuple[list, list]] = {}  # agent -> its filter's control bounds, as floats
         self._groups = self._group_agents()
+        self._order = {a: i for i, a in enumerate(host.agent_names)}  # the one order agents' locks are taken in
         self._rows = {k: {a: i for i, a in enumerate(names)} for k, names in set(self._groups.values())}
         self._group_bounds: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # group key -> (lo, hi), (N, m)
         for key, _ in self._groups.values():
@@ -240,30 +241,64 @@ class TeamRequests:
         return False, P.error_payload(code, message, enc), enc
 
     def _serve(self, req: TeamRequest, payload: bytes, t0: float) -> tuple[dict, int]:
-        host = self.host
-        members: list[_Member] = []
-        entries: dict[str, dict] = {}
-        for name, raw in req.entries.items():
-            m = self._member(req, name, raw)
-            if isinstance(m, dict):
-                entries[name] = m
-            else:
-                members.append(m)
-        order = {a: i for i, a in enumerate(host.agent_names)}
+        members, entries = self._members(req)
+        order = self._order
         members.sort(key=lambda m: order[m.name])
-        vmapped = 0
-        with contextlib.ExitStack() as locks:
+        held = []
+        try:
             for m in members:
-                locks.enter_context(m.rt.lock)
+                m.rt.lock.acquire()
+                held.append(m.rt.lock)
             now = time.monotonic()
             todo = [m for m in members if self._check(m, req, payload, now)]
             vmapped = self._decide([m for m in todo if m.nonfinite is None], req)
             lat = (time.perf_counter() - t0) * 1e6
             for m in todo:
                 self._finish(m, req, payload, now, lat)
+        finally:
+            for lock in reversed(held):
+                lock.release()
         for m in members:
             entries[m.name] = m.entry
         return {name: entries[name] for name in req.entries}, vmapped  # the request's order
+
+    def _members(self, req: TeamRequest) -> tuple[list[_Member], dict[str, dict]]:
+        """Every entry checked: (members to decide, {agent: its error entry}). The usual entry (a
+        served agent, ``{"u_des": [m plain numbers]}`` and no own seq) is checked with the others in
+        one numpy pass; any other, or one that pass finds not finite, by :meth:`_member` alone (the
+        same checks and error entries, one by one)."""
+        agents, m = self.host.agents, self.host.control_dim
+        usual, rest = [], []
+        for name, raw in req.entries.items():
+            rt = agents.get(name)
+            v = raw.get("u_des") if type(raw) is dict and rt is not None and "seq" not in raw else None
+            if type(v) is list and len(v) == m and _PLAIN_NUMBERS.issuperset(map(type, v)):
+                usual.append((name, rt, v))
+            else:
+                rest.append((name, raw))
+        members: list[_Member] = []
+        if usual:
+            try:
+                U = np.array([v for _, _, v in usual], dtype=np.float64).reshape(len(usual), m)
+            except OverflowError:  # an integer literal beyond float64: each alone says which
+                U = None
+            if U is None:
+                rest += [(name, req.entries[name]) for name, _, _ in usual]
+            else:
+                finite = np.isfinite(U).all(axis=1).tolist()
+                for (name, rt, _), u, ok in zip(usual, U, finite):
+                    if ok:
+                        members.append(_Member(name, rt, req.seq, u))
+                    else:  # the non-finite case (the fail-safe) and its message: as one by one
+                        rest.append((name, req.entries[name]))
+        entries: dict[str, dict] = {}
+        for name, raw in rest:
+            got = self._member(req, name, raw)
+            if isinstance(got, dict):
+                entries[name] = got
+            else:
+                members.append(got)
+        return members, entries
 
     def _member(self, req: TeamRequest, name: str, raw: Any) -> _Member | dict:
         """The agent's checked entry, or its error entry (counted and audited)."""
