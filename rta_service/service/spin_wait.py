@@ -1,55 +1,54 @@
-"""The transport's worker loop, with an optional busy-poll that keeps the deciding thread hot.
+"""The low-latency option's deciding thread: it busy-polls for the next query before it blocks.
 
-A thread that blocks on a queue between requests sleeps: its CPU halts (on a VM it goes back
-to the hypervisor), other work runs there, and the next decision starts with cold caches and
-branch predictors. Measured in one process on this project's 2-core VM (inspection filter,
-``handle_filter``): 61 µs p50 back-to-back, 234 µs after each 0.9 ms sleep. At 1 kHz every
-request is such a cold call.
+A thread that blocks between requests sleeps: its CPU halts (on a VM it goes back to the
+hypervisor), other work runs there, and the next decision starts with cold caches and branch
+predictors. Measured in one process on this project's 2-core VM (inspection filter,
+``ServiceHost.handle_filter``, p50): 59 µs back-to-back, 226 µs after each 0.9 ms sleep, 110 µs
+after 0.9 ms of busy-polling an empty Zenoh channel, 225 µs after 0.9 ms of ``time.sleep(0)``
+turns (a system call on every turn is as cold as sleeping). At 1 kHz every request is a call
+after such a pause.
 
-:func:`run_in_order` handles a queue's items in arrival order. With ``spin_s > 0`` the thread,
-once the queue is empty, polls it for up to ``spin_s`` before it blocks: a request that comes
-within the window is taken by a thread that never slept. The window restarts after every item,
-so a steady loop at a period shorter than ``spin_s`` keeps one CPU busy (about a core at any
-rate above ``1 / spin_s``; docs/configuration.md, ``[service] spin_us``), and an idle service
-blocks again ``spin_s`` after its last request (no CPU while idle).
-
-The poll lets go of the GIL on every turn (``time.sleep(0)``): the Zenoh thread that enqueues
-(an ``indirect=False`` callback) needs it to hand the next item over, and would otherwise wait
-for the interpreter's switch interval (5 ms).
+:func:`serve_hot` takes queries from a Zenoh FIFO channel (``declare_queryable(key,
+zenoh.handlers.FifoChannel(n))``): Zenoh's receiving thread pushes into it without Python's GIL,
+and ``try_recv`` gives the GIL back on every turn without a system call, so the other Python
+threads still run while this one polls. After each query it polls for up to ``spin_s`` and then
+blocks in ``recv``: a steady loop whose period is shorter than ``spin_s`` keeps one CPU busy; an
+idle service blocks again ``spin_s`` after its last query (no CPU while idle).
 """
 
 from __future__ import annotations
 
-import queue
+import logging
 import time
 from typing import Any, Callable
 
-STOP = None  # put on the queue: the worker returns once the items before it are handled
+log = logging.getLogger("rta_service.service")
 
 
-def run_in_order(items: "queue.SimpleQueue", spin_s: float = 0.0) -> None:
-    """Handle ``(handle, item)`` pairs in arrival order until :data:`STOP`, busy-polling for up to
-    ``spin_s`` after each before blocking. The handlers catch everything themselves (no exception
-    leaves a Zenoh callback), so one bad item never ends the worker."""
-    empty, get_nowait, sleep, clock = items.empty, items.get_nowait, time.sleep, time.perf_counter
+def serve_hot(queryable: Any, handle: Callable[[Any], None], spin_s: float) -> None:
+    """Hand every query of ``queryable`` (a FIFO-channel one) to ``handle``, in arrival order,
+    busy-polling for up to ``spin_s`` after each before blocking; returns once the queryable is
+    undeclared (its channel closed). ``handle`` catches everything itself (no exception leaves a
+    Zenoh callback), so one bad query never ends the thread."""
+    # the handler's own methods, not the queryable's: a recv on the queryable holds it borrowed, so
+    # undeclaring it from another thread would fail ("Already borrowed") and the channel stay open
+    channel = queryable.handler
+    try_recv, clock = channel.try_recv, time.perf_counter
     while True:
-        if spin_s > 0.0 and empty():
+        query = try_recv()
+        if query is None:
             end = clock() + spin_s
-            while empty() and clock() < end:
-                sleep(0)  # the GIL goes for a moment: the enqueuing thread needs it
-        pair = get_nowait() if not empty() else items.get()
-        if pair is STOP:
-            return
-        handle, item = pair
-        del pair
-        handle(item)
-        # dropped now, not at the next item: a Zenoh query answers its client (the final reply)
-        # only once the last reference to it is gone
-        del handle, item
-
-
-def enqueue(items: "queue.SimpleQueue", handle: Callable[[Any], None]) -> Callable[[Any], None]:
-    """A Zenoh callback body that only puts ``(handle, item)`` on ``items`` (built here, not in a loop:
-    each callback keeps its own ``handle``)."""
-    put = items.put
-    return lambda item: put((handle, item))
+            while query is None and clock() < end:
+                query = try_recv()  # no system call; the GIL goes and comes back
+            if query is None:
+                try:
+                    query = channel.recv()  # blocks (without the GIL) until a query or the close
+                except Exception:  # noqa: BLE001 - the channel is closed: the queryable is undeclared
+                    return
+        try:
+            handle(query)
+        except Exception:  # noqa: BLE001 - the handlers catch their own; this is the last guard
+            log.exception("hot filter thread: a query's handler failed")
+        # dropped now, not at the next query: Zenoh sends the query's final reply (the client's get
+        # returns) only once the last reference to it is gone
+        del query

@@ -30,6 +30,11 @@ Wildcards: a query or sample on a key expression with a wildcard chunk (``get("r
 reaches these declarations too. Only the status queryable answers it (with its own concrete
 key); the filter and reset queryables and the state/desired subscribers drop it, so it never
 steps a filter, resets anything, or reaches a handler with a ``*`` for an agent.
+
+Threads: the filter and team queries are decided on zenoh-python's callback threads, which block
+between queries; with ``[service] spin_us`` (the low-latency option, docs/configuration.md) on one
+thread of ours, ``rta-decide``, that busy-polls for the next query for up to ``spin_us`` before it
+blocks (:mod:`~rta_service.service.spin_wait`). The stream samples have their own worker either way.
 """
 
 from __future__ import annotations
@@ -48,11 +53,12 @@ from rta_service.service.config import ZenohSettings, zenoh_config
 from rta_service.service.host import ServiceHost
 from rta_service.service.keyexpr import ANY_AGENT, ServiceKeys, agent_of, is_team, is_wildcard, reset_agents
 from rta_service.service.replica import SETTLE_S, ReplicaElection
-from rta_service.service.spin_wait import STOP, enqueue, run_in_order
+from rta_service.service.spin_wait import serve_hot
 
 log = logging.getLogger("rta_service.service")
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
+HOT_QUEUE = 1024  # queries the hot thread's channel holds (spin_us); when full, Zenoh's receiving thread waits
 
 
 def _encoding_name(encoding: Any) -> str | None:
@@ -61,12 +67,18 @@ def _encoding_name(encoding: Any) -> str | None:
 
 
 def _ordered(stream: "queue.SimpleQueue", handle: Callable[[Any], None]):
-    """A callback that only enqueues, run on Zenoh's own receiving thread (``indirect=False``), so
-    samples of every stream subscriber keep their arrival order in one queue: a desired sent right
-    after a state is handled after that state. With zenoh-python's default (indirect) callbacks each
-    subscriber has its own thread and that order is lost. With ``[service] spin_us`` the filter and
-    team queries go to the same queue (one hot deciding thread, :mod:`~rta_service.service.spin_wait`)."""
-    return zenoh.handlers.Callback(enqueue(stream, handle), indirect=False)
+    """A subscriber callback that only enqueues, run on Zenoh's own receiving thread
+    (``indirect=False``), so samples of every stream subscriber keep their arrival order in one
+    queue: a desired sent right after a state is handled after that state. With zenoh-python's
+    default (indirect) callbacks each subscriber has its own thread and that order is lost."""
+    return zenoh.handlers.Callback(lambda sample: stream.put((handle, sample)), indirect=False)
+
+
+def _run_in_order(stream: "queue.SimpleQueue") -> None:
+    """The one stream worker: handles the queued samples in arrival order until ``None``."""
+    while (item := stream.get()) is not None:
+        handle, sample = item
+        handle(sample)  # the handlers catch everything themselves (no exception leaves a callback)
 
 
 def _quietly(undeclare: Callable[[], Any]) -> Callable[[], None]:
@@ -87,7 +99,7 @@ class ZenohTransport:
         self.keys = keys
         self.settings = settings
         self.settle_s = settle_s
-        # [service] spin_us: how long the deciding thread busy-polls for the next request (0: it blocks)
+        # [service] spin_us: how long the deciding thread busy-polls for the next query (0: it blocks)
         self.spin_s = host.cfg.spin_us * 1e-6
         self.session: zenoh.Session | None = None
         self._publishers: dict[str, Any] = {}
@@ -233,16 +245,12 @@ class ZenohTransport:
             pub = self._publishers[a] = s.declare_publisher(keys.safe(a), encoding=_JSON)
             stack.callback(_quietly(pub.undeclare))
         streams: queue.SimpleQueue = queue.SimpleQueue()
-        worker = threading.Thread(target=run_in_order, args=(streams, self.spin_s), name="rta-streams", daemon=True)
+        worker = threading.Thread(target=_run_in_order, args=(streams,), name="rta-streams", daemon=True)
         worker.start()
         stack.callback(worker.join, 5.0)  # after the subscribers are undeclared (the stack unwinds in reverse)
-        stack.callback(streams.put, STOP)
-        # spin_us: the decisions on the one hot worker; else on zenoh-python's own callback threads
-        on_filter, on_team = ((_ordered(streams, self._on_filter), _ordered(streams, self._on_team_filter))
-                              if self.spin_s > 0 else (self._on_filter, self._on_team_filter))
+        stack.callback(streams.put, None)
         for entity in (
-            s.declare_queryable(keys.filter(ANY_AGENT), on_filter),
-            s.declare_queryable(keys.team_filter, on_team),
+            *self._declare_filter_queries(s),
             s.declare_queryable(keys.status, self._on_status),
             s.declare_queryable(keys.reset, self._on_reset),
             s.declare_queryable(keys.agent_reset(ANY_AGENT), self._on_reset),
@@ -256,6 +264,28 @@ class ZenohTransport:
         stack.callback(self._election.stop)
         self._election.start()
         return self
+
+    def _declare_filter_queries(self, s) -> tuple:
+        """The filter and team queryables. Without ``spin_us`` each answers on its own zenoh-python
+        callback thread, which blocks between queries. With it one queryable on ``*/filter`` (it
+        receives the team key too) queues its queries in a Rust channel, and one thread of ours
+        takes them, busy-polling for up to ``spin_us`` before it blocks (:mod:`spin_wait`)."""
+        if self.spin_s <= 0:
+            return (s.declare_queryable(self.keys.filter(ANY_AGENT), self._on_filter),
+                    s.declare_queryable(self.keys.team_filter, self._on_team_filter))
+        queryable = s.declare_queryable(self.keys.filter(ANY_AGENT), zenoh.handlers.FifoChannel(HOT_QUEUE))
+        hot = threading.Thread(target=serve_hot, args=(queryable, self._on_any_filter, self.spin_s),
+                               name="rta-decide", daemon=True)
+        hot.start()
+        self._stack.callback(hot.join, 5.0)  # once the queryable is undeclared (its channel closes: the thread returns)
+        return (queryable,)
+
+    def _on_any_filter(self, query):
+        """The hot thread's dispatch: the team key to the team handler, every other to the agent's."""
+        if is_team(query.key_expr):
+            self._on_team_filter(query)
+        else:
+            self._on_filter(query)
 
     def close(self) -> None:
         """Leave the election first (the gate closes, the tokens go), then everything else, the

@@ -1,0 +1,167 @@
+"""The low-latency option ``[service] spin_us`` (docs/configuration.md, rta_service/service/spin_wait.py).
+
+Real ``rta-service serve`` processes read it from their TOML file: one with the option, one
+without, the same numpy demo filters (fast to start). The promises tried here: the file's key
+reaches the transport (the service's deciding thread busy-polls after a query, so its process
+uses CPU during the window and the one without does not), the service is idle again once the
+window has run out (process CPU over 1 s near zero), the decisions (commands, errors, filter
+state, team requests) are the same with and without, and a service with the option stops
+cleanly. The key's range is checked at start-up like every other key.
+"""
+
+from __future__ import annotations
+
+import glob
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from rta_service.service import config as C
+from rta_service.service import protocol as P
+from rta_service.service.client import RTAClient, RTARequestError
+from rta_service.service.demo import make_scenario
+from rta_service.service.server import RTAServer
+from service_procs import DEMO, READY_TIMEOUT, Proc, ep, free_port
+
+SPIN_US = 100_000  # the longest window allowed: long enough to see the busy-poll on a loaded machine
+SC = make_scenario()
+
+
+def process_cpu_s(pid: int) -> float:
+    """A process's CPU time so far, every thread's (``/proc/<pid>/task/*/schedstat``: ns on a CPU)."""
+    total = 0
+    for path in glob.glob(f"/proc/{pid}/task/*/schedstat"):
+        try:
+            with open(path) as fh:
+                total += int(fh.read().split()[0])
+        except (OSError, ValueError, IndexError):  # a thread that ended meanwhile
+            pass
+    return total * 1e-9
+
+
+def cpu_over(pid: int, seconds: float) -> float:
+    c0 = process_cpu_s(pid)
+    time.sleep(seconds)
+    return process_cpu_s(pid) - c0
+
+
+@pytest.fixture(scope="module")
+def services(tmp_path_factory):
+    """{"on": (proc, client), "off": (proc, client)}: the demo filters, with and without spin_us."""
+    tmp = tmp_path_factory.mktemp("low-latency")
+    procs, ports = {}, {}
+    for mode, spin in (("on", SPIN_US), ("off", 0)):
+        cfg = tmp / f"{mode}.toml"
+        cfg.write_text(f"[service]\nname = 'spin{mode}'\nspin_us = {spin}\n[filter]\nkind = 'demo'\n")
+        ports[mode] = free_port()
+        procs[mode] = Proc(["serve", "--scenario", DEMO, "--config", str(cfg), "--listen", ep(ports[mode])], tmp)
+    session = RTAClient(connect=[ep(p) for p in ports.values()], timeout=2.0)
+    try:
+        clients = {m: RTAClient(session=session.session, service=f"spin{m}", timeout=2.0) for m in procs}
+        for m in procs:
+            procs[m].wait_line("READY", READY_TIMEOUT)
+            clients[m].wait_ready(READY_TIMEOUT)
+        yield {m: (procs[m], clients[m]) for m in procs}
+    finally:
+        session.close()
+        for m, p in procs.items():
+            t0 = time.monotonic()
+            rc = p.stop()
+            assert rc == 0 and "STOPPED" in p.lines, (m, p.stderr())
+            assert time.monotonic() - t0 < 5.0, f"{m}: the hot thread held up the stop"
+
+
+def exchange(c: RTAClient) -> list:
+    """One fixed sequence of requests; what came back, field by field (everything but the timing)."""
+    x = SC.initial_state()
+    near = x.copy()
+    near[0] = 9.9  # 0.1 from the wall: the filter intervenes, and the demo filter latches
+    out = []
+
+    def keep(r):
+        out.append((r.seq, r.u.tolist(), r.intervening, r.active, r.values, r.status, r.fallback))
+
+    def refused(call):
+        with pytest.raises(RTARequestError) as ei:
+            call()
+        out.append(("error", ei.value.code))
+
+    c.reset()
+    keep(c.filter("agent1", x, [0.5, 0.0], SC.dt, t=0.0, seq=1))
+    keep(c.filter("agent1", near, [1.0, 0.0], SC.dt, t=0.1, seq=2))  # intervenes
+    keep(c.filter("agent1", x, [0.5, 0.0], SC.dt, t=0.2, seq=3))  # latched: still "latched"
+    refused(lambda: c.filter("agent1", x[:-1], [0.5, 0.0], SC.dt, t=0.3, seq=4))  # wrong length
+    refused(lambda: c.filter("agent1", x, [np.nan, 0.0], SC.dt, t=0.3, seq=4))  # non-finite
+    refused(lambda: c.filter("agent1", x, [0.5, 0.0], SC.dt, t=0.3, seq=2))  # seq going back
+    team = c.filter_team({"agent2": [0.3, 0.1], "agent3": [1.0, 0.0]}, near, SC.dt, t=0.4, seq=5)
+    out.append(("team", team.seq, sorted(team.errors)))
+    for a in sorted(team.replies):
+        keep(team.replies[a])
+    c.reset("agent1")
+    keep(c.filter("agent1", x, [0.5, 0.0], SC.dt, t=0.5, seq=6))  # the latch is gone
+    return out
+
+
+def test_decisions_are_the_same_with_and_without(services):
+    on, off = (exchange(services[m][1]) for m in ("on", "off"))
+    assert on == off
+    assert any(e[0] == "error" for e in on) and any(e[2] is True for e in on if e[0] not in ("error", "team"))
+
+
+def test_a_wildcard_query_is_answered_by_the_status_only(services):
+    """The hot thread's one queryable on ``*/filter`` drops a wildcard query as the default path does
+    (it steps no filter: the next request with seq 1 is still accepted)."""
+    _, c = services["on"]
+    c.reset()
+    body = P.dumps(P.filter_request(1, 0.0, SC.initial_state(), [0.1, 0.0], SC.dt))
+    for key in ("rta/spinon/**", "rta/spinon/*/filter", "rta/spinon/team/*"):
+        replies = list(c.session.get(key, payload=body, timeout=2.0))
+        assert [str(r.ok.key_expr) for r in replies if r.ok is not None] == (
+            ["rta/spinon/status"] if key.endswith("**") else []), key
+        assert all(r.ok is not None for r in replies), key
+    assert c.filter("agent1", SC.initial_state(), [0.1, 0.0], SC.dt, t=0.0, seq=1).seq == 1
+
+
+def test_the_key_reaches_the_transport_and_idle_cpu_falls_back(services):
+    """After a query the service with spin_us busy-polls (its process uses CPU for the window); the
+    one without sleeps. Once the window has run out both are idle: near zero CPU over 1 s."""
+    window = {}
+    for mode, (proc, client) in services.items():
+        client.reset()  # the seq/t rules start afresh (this test does not depend on the other's requests)
+        client.filter("agent1", SC.initial_state(), [0.1, 0.0], SC.dt, t=0.0, seq=1)
+        window[mode] = cpu_over(proc.p.pid, 0.08)  # inside the 100 ms window
+    # the spinning thread gets the CPU it asks for only in part on a loaded machine: 8 of 80 ms is
+    # a fraction no idle service reaches (the one without: under 1 ms here)
+    assert window["on"] > 0.008 and window["on"] > 3 * window["off"], window
+    time.sleep(SPIN_US * 1e-6)  # past the window: the thread blocks in recv
+    idle = {mode: cpu_over(proc.p.pid, 1.0) for mode, (proc, _) in services.items()}
+    assert idle["on"] < 0.05 and idle["off"] < 0.05, idle  # under 5 % of a core (the watchdog, keep-alives)
+    # and a query after the idle second is still answered (the blocked thread wakes)
+    assert services["on"][1].filter("agent1", SC.initial_state(), [0.1, 0.0], SC.dt, t=1.0, seq=2).status == "ok"
+
+
+def test_the_hot_thread_exists_only_with_the_option_and_ends_with_the_service():
+    """In one process, as ``serve`` builds it: the config's spin_us makes the transport start one
+    deciding thread; without the key there is none; stopping the server ends it."""
+    for spin, hot_threads in ((0, 0), (1000, 1)):
+        cfg = C.from_dict({"service": {"name": f"hot{spin}", "spin_us": spin, "warmup": False},
+                           "filter": {"kind": "demo"}, "zenoh": {"listen": [ep(free_port())]}})
+        server = RTAServer(SC, cfg).start()
+        try:
+            hot = [t for t in threading.enumerate() if t.name == "rta-decide"]
+            assert len(hot) == hot_threads
+        finally:
+            server.stop()
+        for t in hot:
+            t.join(5.0)
+            assert not t.is_alive()
+
+
+@pytest.mark.parametrize("value", [-1, 100_001, 1.5, True, "1500"])
+def test_the_key_is_checked(value):
+    with pytest.raises(C.ConfigError) as ei:
+        C.from_dict({"service": {"spin_us": value}})
+    assert ei.value.key == "service.spin_us" and "0 to 100000" in str(ei.value)
+    assert C.from_dict({"service": {"spin_us": 1500}}).spin_us == 1500 and C.ServiceConfig().spin_us == 0
