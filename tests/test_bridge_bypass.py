@@ -300,6 +300,27 @@ def test_external_position_estimates_are_refused_by_default(rig):
     assert [m for m in rig.autopilot.messages(since=since) if m.get_type() in kinds] == []
 
 
+def test_parameters_the_model_stands_on_are_not_set_from_the_offboard_side(rig):
+    """Defect: PARAM_SET passed whatever it set: MPC_ACC_HOR lowered under the scenario's acceleration bound
+    (the vehicle then brakes slower than every decision assumes) or MPC_XY_VEL_P_ACC (the k_v the decisions
+    convert with) went to the autopilot. Other parameters still pass byte for byte."""
+    bad = [M.MAVLink_param_set_message(1, 1, b"MPC_ACC_HOR", 0.5, M.MAV_PARAM_TYPE_REAL32),
+           M.MAVLink_param_set_message(1, 1, b"MPC_XY_VEL_P_ACC", 0.2, M.MAV_PARAM_TYPE_REAL32),
+           M.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 30.0, M.MAV_PARAM_TYPE_REAL32),
+           M.MAVLink_param_set_message(1, 1, b"PSC_VELXY_P", 0.2, M.MAV_PARAM_TYPE_REAL32)]
+    fine = M.MAVLink_param_set_message(1, 1, b"MPC_XY_VEL_MAX", 7.5, M.MAV_PARAM_TYPE_REAL32)
+    since = time.monotonic()
+    for m in bad:
+        rig.offboard.send(m)
+    rig.offboard.send(fine)
+    got = rig.autopilot.wait_for(lambda m: m.get_type() == "PARAM_SET" and m.param_id == "MPC_XY_VEL_MAX", 2)
+    time.sleep(0.05)
+    assert [m.param_id for m in rig.autopilot.messages("PARAM_SET", since)] == ["MPC_XY_VEL_MAX"]
+    assert bytes(got.get_msgbuf()) == bytes(fine.get_msgbuf())
+    texts = [m.text for m in rig.offboard.messages("STATUSTEXT", since)]
+    assert sum("model_parameter" in t for t in texts) >= 1, texts
+
+
 def test_non_motion_commands_still_pass_unchanged(rig):
     """The other side: arming, requests, OFFBOARD/HOLD and a take-off into the safe set pass byte for byte."""
     up = [_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), _long(M.MAV_CMD_REQUEST_MESSAGE, 242),

@@ -16,6 +16,9 @@ one the dialect does not know, is refused):
   ArduPilot GUIDED, LOITER and BRAKE; the autopilot's kind from its HEARTBEAT);
   ``MAV_CMD_NAV_TAKEOFF`` (``COMMAND_LONG``) passes only straight up to a target inside
   the static safe set (:func:`takeoff_target`);
+* ``PARAM_SET`` / ``PARAM_EXT_SET`` of a parameter the RTA's model of the autopilot stands
+  on (:data:`MODEL_PARAMS`: velocity gains, acceleration, tilt and thrust bounds, offboard loss,
+  fence, estimator, sensors) refused; other parameters pass;
 * refused unless opted in (``pass_estimates``): external estimates and sensor data the
   autopilot fuses into its position, velocity or height (:data:`ESTIMATE_TYPES`: vision,
   mocap, odometry, ``GPS_INPUT``, RTK corrections, flow, range, HIL);
@@ -58,9 +61,26 @@ ESTIMATE_TYPES = ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "VICON_PO
                   "HIL_SENSOR", "HIL_GPS", "HIL_OPTICAL_FLOW")
 
 
+# Parameters the RTA's model of the autopilot stands on (its velocity-tracking gain k_v, its acceleration and tilt
+# bounds, the offboard-loss behaviour, the autopilot's own fence and estimator): set from the offboard side they
+# would make every decision wrong for the vehicle that flies it. Names and name prefixes, PX4 and ArduPilot.
+MODEL_PARAMS = ("MPC_XY_VEL_P_ACC", "MPC_Z_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "MPC_Z_VEL_I_ACC", "MPC_XY_VEL_D_ACC",
+                "MPC_Z_VEL_D_ACC", "MPC_ACC_", "MPC_JERK_", "MPC_TILTMAX_", "MPC_THR_", "COM_OF_LOSS_T", "COM_OBL_",
+                "GF_", "EKF2_", "SENS_", "CAL_", "PSC_", "WPNAV_", "ANGLE_MAX", "GUID_", "FENCE_", "ATC_", "EK2_",
+                "EK3_", "AHRS_", "INS_", "COMPASS_", "MOT_")
+PARAM_SET_TYPES = ("PARAM_SET", "PARAM_EXT_SET")
+
+
 def policed(kind: str) -> bool:
     """Whether a message of type ``kind`` from the offboard side goes through :func:`check`."""
-    return kind in POLICED_TYPES or kind in ESTIMATE_TYPES or kind.startswith(UNKNOWN_PREFIX)
+    return (kind in POLICED_TYPES or kind in ESTIMATE_TYPES or kind in PARAM_SET_TYPES
+            or kind.startswith(UNKNOWN_PREFIX))
+
+
+def _param_name(raw) -> str:
+    if isinstance(raw, (bytes, bytearray)):
+        raw = raw.decode("utf-8", "replace")
+    return str(raw).split("\x00", 1)[0].strip().upper()
 
 
 GUIDED_GOTO, GUIDED_ALTITUDE = 2, 3  # MISSION_ITEM.current values ArduPilot flies at once in GUIDED
@@ -224,6 +244,13 @@ def check(msg, vehicle: Vehicle, pass_estimates: bool = False) -> None:
     """Returns when ``msg`` (a message :func:`policed` names) may be forwarded; raises :class:`CommandRefused`.
     ``pass_estimates``: :data:`ESTIMATE_TYPES` pass (an explicit opt-in for a trusted estimate source)."""
     kind = msg.get_type()
+    if kind in PARAM_SET_TYPES:
+        name = _param_name(msg.param_id)
+        if any(name == p or (p.endswith("_") and name.startswith(p)) for p in MODEL_PARAMS):
+            raise CommandRefused("model_parameter", f"{kind} {name}: the RTA's model of the autopilot (k_v, its "
+                                                    "acceleration and tilt bounds, offboard loss, fence, estimator) "
+                                                    "stands on it; set it on the autopilot's own link")
+        return
     if kind in ESTIMATE_TYPES:
         if pass_estimates:
             return
