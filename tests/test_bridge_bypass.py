@@ -541,7 +541,7 @@ def test_estimates_pass_only_when_opted_in():
     with pytest.raises(C.CommandRefused) as e:
         C.check(msg, _vehicle())
     assert e.value.reason == "external_estimate"
-    assert all(C.policed(k) for k in C.ESTIMATE_TYPES) and not C.policed("PARAM_SET")
+    assert all(C.policed(k) for k in C.ESTIMATE_TYPES) and C.policed("PARAM_SET") and not C.policed("HEARTBEAT")
 
 
 def test_addressing_of_setpoints():
