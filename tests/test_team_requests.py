@@ -8,6 +8,7 @@ audit log and replay), and one real ``serve`` process over Zenoh on a free loopb
 from __future__ import annotations
 
 import dataclasses
+import math
 import struct
 
 import numpy as np
@@ -325,6 +326,30 @@ def test_a_bad_row_of_the_team_program_becomes_that_agents_fail_safe(fresh, scen
     for a in ("deputy1", "deputy2", "deputy4", "deputy5"):
         assert same_decision(got["agents"][a], single(sh, a, 1, 0.0, x, u[a]))
         assert np.array_equal(th.agents[a].rta._flat, sh.agents[a].rta._flat)
+
+
+def test_a_nonfinite_constraint_value_reaches_the_json_reply_as_nan(fresh, scenario):
+    """A decision may carry a non-finite constraint value (h); the JSON reply writes it as NaN
+    (the fast encoder, which would write null, is used only when the batch found none)."""
+    th, _ = fresh
+    tf = next(iter(th.team_requests._teams.values()))
+    real, layout = tf.decide, tf.filt._packing
+    first_value = layout.u.stop + 5 + 2 * len(layout.row_labels)  # the packed h starts here
+
+    def with_nan(x, U, dt):
+        out = real(x, U, dt).copy()
+        out[tf.names.index("deputy2"), first_value] = np.nan
+        return out
+
+    x, u = next(iter(states(scenario, 1)))
+    tf.decide = with_nan
+    try:
+        got = team(th, team_body(0, 0.0, x, u))
+    finally:
+        del tf.decide
+    first = layout.constraint_names[0]
+    assert math.isnan(got["agents"]["deputy2"]["values"][first])
+    assert all(math.isfinite(got["agents"][a]["values"][first]) for a in ("deputy1", "deputy3"))
 
 
 # ---------------------------------------------------------------- the audit log and replay

@@ -265,6 +265,7 @@ class PackedLayout:
                 active[i] = tuple(named[ends[i]:ends[i + 1]])
         mode = [MODE_NAMES[f[3]] for f in flags]  # a code that is not one raises KeyError, as in result()
         h, phi = out[:, self._h], out[:, self._phi]
+        finite = np.isfinite(out[:, self.u]).all(axis=1) & np.isfinite(h).all(axis=1)
         return DecodedRows(
             u=out[:, self.u].tolist(),
             intervening=[f[0] == 1.0 for f in flags],
@@ -275,6 +276,7 @@ class PackedLayout:
             fallback=[md if f[2] == 1.0 else None for md, f in zip(mode, flags)],
             mode=mode,
             trajectory=[SOURCE_NAMES[f[4]] for f in flags],
+            finite=finite.tolist(),
         )
 
     def results(self, out: np.ndarray) -> list[FilterResult]:
@@ -296,7 +298,7 @@ class PackedLayout:
 class DecodedRows(NamedTuple):
     """A team's output decoded over the batch (:meth:`PackedLayout.rows`): one list per field, one
     entry per row, Python values (``u``, ``h``, ``phi``: lists of floats; ``phi`` None when it equals
-    ``h`` in every row)."""
+    ``h`` in every row; ``finite``: the row's ``u`` and ``h`` hold no NaN/inf)."""
 
     u: list
     intervening: list
@@ -307,6 +309,7 @@ class DecodedRows(NamedTuple):
     fallback: list
     mode: list
     trajectory: list
+    finite: list
 
 
 def _active_labels(labels: tuple, act: list, pts: list) -> tuple[str, ...]:

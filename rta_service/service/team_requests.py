@@ -139,6 +139,7 @@ class _Member:
     u_des: np.ndarray
     nonfinite: str | None = None  # the message, when u_des is not finite (the fail-safe case)
     entry: dict | None = None  # what the reply says for this agent (once known)
+    finite: bool = False  # its entry is a team program's decision whose u and values are all finite
 
 
 def _error_entry(code: str, message: str) -> dict:
@@ -222,12 +223,13 @@ class TeamRequests:
         try:
             enc = P.normalize_encoding(encoding)
             req = parse_team_request(P.loads(payload, enc), host.state_dim)
-            entries, vmapped = self._serve(req, payload, t0)
+            entries, vmapped, finite = self._serve(req, payload, t0)
             lat = (time.perf_counter() - t0) * 1e6
             reply = {"v": P.PROTOCOL_VERSION, "seq": req.seq, "agents": entries, "vmapped": vmapped, "latency_us": lat}
             if req.strict_json and enc == P.JSON:
                 return True, P.dumps_strict(reply, listed=True), enc
-            return True, P.dumps(reply, enc, finite=enc == P.JSON and _all_finite(entries, lat)), enc  # (msgpack: any float)
+            # the fast JSON encoder only when no float is NaN/inf (msgpack writes any float)
+            return True, P.dumps(reply, enc, finite=enc == P.JSON and _all_finite(entries, lat, finite)), enc
         except P.ProtocolError as exc:
             return self._refuse(req, exc.code, exc.message, enc)
         except Exception as exc:  # noqa: BLE001 - never escape
@@ -260,7 +262,8 @@ class TeamRequests:
                 lock.release()
         for m in members:
             entries[m.name] = m.entry
-        return {name: entries[name] for name in req.entries}, vmapped  # the request's order
+        finite = {m.name for m in members if m.finite}
+        return {name: entries[name] for name in req.entries}, vmapped, finite  # the request's order
 
     def _members(self, req: TeamRequest) -> tuple[list[_Member], dict[str, dict]]:
         """Every entry checked: (members to decide, {agent: its error entry}). The usual entry (a
@@ -392,7 +395,7 @@ class TeamRequests:
             reply = _reply(m.seq, decoded, j, layout.constraint_names)
             if ok[j]:
                 m.rt.rta._flat = states[j].copy()
-                m.entry = reply
+                m.entry, m.finite = reply, decoded.finite[j]
             else:  # the filter state stays as it was (the decision failed), as in host.decide
                 m.entry = self._internal_error(m, req, reply["u"])
         return True
@@ -478,9 +481,10 @@ def _reply(seq: int, d: Any, j: int, names: tuple[str, ...]) -> dict:
     return reply
 
 
-def _all_finite(entries: dict, lat: float) -> bool:
+def _all_finite(entries: dict, lat: float, known: set) -> bool:
+    """No float of the reply is NaN/inf (``known``: the agents whose entries are already known finite)."""
     total = lat
-    for e in entries.values():
-        if "u" in e:
+    for a, e in entries.items():
+        if "u" in e and a not in known:
             total += sum(e["u"]) + sum(e["values"].values())
     return math.isfinite(total)
