@@ -18,8 +18,8 @@ import sys
 from typing import Any, Callable
 
 from rta_service import registry
-from rta_service.service.config import (DEFAULT_LEASE_MS, DEFAULT_LISTEN, LEASE_MS_RANGE, ConfigError, check_endpoint,
-                                        check_lease_ms, check_service_name)
+from rta_service.service.config import (DEFAULT_LEASE_MS, DEFAULT_LISTEN, LEASE_MS_RANGE, SPIN_US_RANGE, ConfigError,
+                                        check_endpoint, check_lease_ms, check_service_name, check_spin_us)
 
 DEFAULT_FILTER_KIND = "explicit_asif"
 
@@ -83,6 +83,25 @@ def lease_ms(flag: str, value: str | None) -> int | None:
     return check_lease_ms(flag, int(text))
 
 
+def add_spin_us(p: argparse.ArgumentParser) -> None:
+    """``--spin-us`` (``[service] spin_us``, the low-latency option), read as text and checked by :func:`spin_us`."""
+    lo, hi = SPIN_US_RANGE
+    p.add_argument("--spin-us", dest="spin_us", metavar="US",
+                   help=f"low latency for fast loops: the deciding thread busy-polls this many µs for the next query "
+                        f"before it blocks ({lo} to {hi}; 1500 for 1 kHz; about a core busy while the loop runs; "
+                        f"default: [service] spin_us, else 0, off)")
+
+
+def spin_us(flag: str, value: str | None) -> int | None:
+    """The ``--spin-us`` value as an integer, checked; ``None`` when the flag is absent."""
+    if value is None:
+        return None
+    text = value.strip()
+    if not (text.isascii() and text.isdigit()):
+        raise ConfigError(flag, f"must be an integer number of microseconds, got {value!r}")
+    return check_spin_us(flag, int(text))
+
+
 def endpoints(flag: str, values: list[str] | None) -> list[str] | None:
     """The endpoints of a repeatable, comma-separated flag, each checked; ``None`` when the flag is absent."""
     if values is None:
@@ -116,4 +135,4 @@ def command(options_from_args: Callable[[argparse.Namespace], Any], main: Callab
 
 
 __all__ = ["DEFAULT_FILTER_KIND", "DEFAULT_LISTEN", "ConfigError", "add_filter_kind", "add_lease", "add_scenario",
-           "add_service_name", "add_zenoh", "command", "endpoints", "lease_ms", "service_name"]
+           "add_service_name", "add_spin_us", "add_zenoh", "command", "endpoints", "lease_ms", "service_name", "spin_us"]

@@ -18,6 +18,7 @@ import time
 import numpy as np
 import pytest
 
+from rta_service import flags
 from rta_service.service import config as C
 from rta_service.service import protocol as P
 from rta_service.service.client import RTAClient, RTARequestError
@@ -165,3 +166,12 @@ def test_the_key_is_checked(value):
         C.from_dict({"service": {"spin_us": value}})
     assert ei.value.key == "service.spin_us" and "0 to 100000" in str(ei.value)
     assert C.from_dict({"service": {"spin_us": 1500}}).spin_us == 1500 and C.ServiceConfig().spin_us == 0
+
+
+@pytest.mark.parametrize("text", ["-1", "100001", "1.5", "fast", ""])
+def test_the_flag_helper_is_checked(text):
+    """``flags.spin_us`` (``--spin-us``, for ``serve``'s parser): a bad value names the flag."""
+    with pytest.raises(C.ConfigError) as ei:
+        flags.spin_us("--spin-us", text)
+    assert ei.value.key == "--spin-us"
+    assert flags.spin_us("--spin-us", " 1500 ") == 1500 and flags.spin_us("--spin-us", None) is None
