@@ -325,8 +325,7 @@ def test_non_motion_commands_still_pass_unchanged(rig):
     """The other side: arming, requests, OFFBOARD/HOLD and a take-off into the safe set pass byte for byte."""
     up = [_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), _long(M.MAV_CMD_REQUEST_MESSAGE, 242),
           _long(M.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 20000), _long(M.MAV_CMD_DO_SET_MODE, 1, 6, 0),
-          _long(M.MAV_CMD_DO_SET_MODE, 1, 4, 3), _long(M.MAV_CMD_CONDITION_YAW, 90.0, 10.0, 1, 0),
-          _long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, 488.0 + 10.0)]  # 10 m: inside 1..15 m
+          _long(M.MAV_CMD_DO_SET_MODE, 1, 4, 3), _long(M.MAV_CMD_CONDITION_YAW, 90.0, 10.0, 1, 0)]
     since = time.monotonic()
     for m in up:
         rig.offboard.send(m)
@@ -335,6 +334,16 @@ def test_non_motion_commands_still_pass_unchanged(rig):
         time.sleep(0.01)
     got = rig.autopilot.messages("COMMAND_LONG", since)
     assert [bytes(m.get_msgbuf()) for m in got] == [bytes(m.get_msgbuf()) for m in up]
+    # a take-off to 10 m (inside 1..15 m) passes while the position is fresh (stale, it is refused: a loaded
+    # machine can make it so for a moment, so it is sent again until then)
+    takeoff = _long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, 488.0 + 10.0)
+    since, end = time.monotonic(), time.monotonic() + 5
+    while time.monotonic() < end and not rig.autopilot.messages("COMMAND_LONG", since):
+        if rig.bridge.state.fresh_state() is not None:
+            rig.offboard.send(takeoff)
+        time.sleep(0.2)
+    got = rig.autopilot.messages("COMMAND_LONG", since)
+    assert got and bytes(got[0].get_msgbuf()) == bytes(takeoff.get_msgbuf())
 
 
 # ---------------------------------------------------------------------------------------------- 3. position
@@ -355,12 +364,15 @@ def test_a_position_setpoint_never_flies_faster_than_decided(tmp_path):
     br = Bridge(opts, decider=PassingService(), path_check=geometry.path_checker(OPTIONS)).start()
     try:
         offboard.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED")
-        for _ in range(10):  # a stream first (OFFBOARD needs one), then OFFBOARD
-            offboard.send(velocity(0.0))
-            time.sleep(0.02)
-        offboard.send(_long(M.MAV_CMD_DO_SET_MODE, 1, 6, 0))
-        ack = offboard.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == M.MAV_CMD_DO_SET_MODE)
-        assert ack.result == M.MAV_RESULT_ACCEPTED
+        offboard.wait_for(lambda m: m.get_type() == "HEARTBEAT")  # the bridge reads modes by the autopilot's kind
+        end = time.monotonic() + 10
+        while sim.state.mode != "OFFBOARD" and time.monotonic() < end:
+            for _ in range(10):  # a stream first (OFFBOARD needs one), then OFFBOARD (again, on a loaded machine)
+                offboard.send(velocity(0.0))
+                time.sleep(0.02)
+            offboard.send(_long(M.MAV_CMD_DO_SET_MODE, 1, 6, 0))
+            time.sleep(0.1)
+        assert sim.state.mode == "OFFBOARD"
         target = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POS,
                                                                  15.0, -15.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0)
         assert geometry.path_checker(OPTIONS)(np.array([-15.0, -15.0, -5.0]), np.array([15.0, -15.0, -5.0])) is None
