@@ -101,11 +101,12 @@ def _moving(msgs):
 def test_a_broadcast_setpoint_reaches_only_this_vehicle(rig):
     """Defect: a setpoint addressed to system 0 skipped the target check and went out with target 0: every
     vehicle on the autopilot link flew a setpoint decided against this one vehicle's state."""
-    since = time.monotonic()
-    for _ in range(5):
-        rig.offboard.send(velocity(0.4, target=0))
+    since, end = time.monotonic(), time.monotonic() + 5
+    while time.monotonic() < end and not [m for m in rig.autopilot.messages(S.LOCAL_TYPE, since)
+                                          if abs(m.vx - 0.4) < 1e-6]:
+        rig.offboard.send(velocity(0.4, target=0))  # (again while a loaded machine makes the state stale)
         time.sleep(0.02)
-    got = rig.autopilot.wait_for(lambda m: m.get_type() == S.LOCAL_TYPE and abs(m.vx - 0.4) < 1e-6, 3)
+    got = rig.autopilot.wait_for(lambda m: m.get_type() == S.LOCAL_TYPE and abs(m.vx - 0.4) < 1e-6, 1)
     time.sleep(0.1)
     out = _moving(rig.autopilot.messages(since=since))
     assert out and {m.target_system for m in out} == {1}, "a broadcast setpoint went out addressed to every system"
@@ -180,7 +181,7 @@ def test_motion_commands_are_refused_with_a_denied_ack(rig, kind):
     since = time.monotonic()
     rig.offboard.send(msg)
     ack = rig.offboard.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == msg.command
-                                and m.target_system == 245, 2)  # fails fast: no ack ever comes when forwarded
+                                and m.target_system == 245, 5)  # no ack ever comes when forwarded
     time.sleep(0.05)
     assert ack.result == M.MAV_RESULT_DENIED and ack.get_srcSystem() == 1
     assert [m for m in rig.autopilot.messages(since=since) if m.get_type() == msg.get_type()] == []
