@@ -8,9 +8,10 @@ The policy is an **allowlist** (fail closed: a command this module does not list
 one the dialect does not know, is refused):
 
 * passed unchanged: disarming and arming (not forced; arming only in a mode that does
-  not fly on its own: not PX4 AUTO.* but HOLD, not ArduPilot AUTO, RTL, …), requests for messages and information,
-  message intervals, calibration and storage, camera, gimbal, video, logging, payload
-  and yaw-only commands (:data:`PASSED`: none of them translates the vehicle);
+  not fly on its own: not PX4 AUTO.* but HOLD, not ArduPilot AUTO, RTL, …), requests for
+  messages and information, message intervals, calibration and storage, camera, gimbal,
+  video, logging, payload and yaw-only commands (:data:`PASSED`: none of them translates
+  the vehicle);
 * checked: ``MAV_CMD_DO_SET_MODE`` and ``SET_MODE`` pass only into a mode whose motion
   is the bridge's setpoints or a stop (:func:`mode_refusal`: PX4 OFFBOARD and HOLD,
   ArduPilot GUIDED, LOITER and BRAKE; the autopilot's kind from its HEARTBEAT);
@@ -22,11 +23,12 @@ one the dialect does not know, is refused):
 * refused unless opted in (``pass_estimates``): external estimates and sensor data the
   autopilot fuses into its position, velocity or height (:data:`ESTIMATE_TYPES`: vision,
   mocap, odometry, ``GPS_INPUT``, RTK corrections, flow, range, HIL);
-* refused, everything else, and every message id the dialect does not know (it
-  could command anything: PX4's ``SET_VELOCITY_LIMITS``, 354, is not in ``ardupilotmega``); among them, by name, every ``MAV_CMD_NAV_*`` command,
-  :data:`MOTION`, ``MISSION_SET_CURRENT``, ``MISSION_ITEM(_INT)`` with ``current`` 2 or 3
-  (ArduPilot's guided go-to and altitude change; a mission upload passes) and ``SET_GPS_GLOBAL_ORIGIN`` (it would move the
-  local frame, and with it the state, under the fence).
+* refused, everything else, and every message id the dialect does not know (it could
+  command anything: PX4's ``SET_VELOCITY_LIMITS``, 354, is not in ``ardupilotmega``);
+  among them, by name, every ``MAV_CMD_NAV_*`` command, :data:`MOTION`,
+  ``MISSION_SET_CURRENT``, ``MISSION_ITEM(_INT)`` with ``current`` 2 or 3 (ArduPilot's
+  guided go-to and altitude change; a mission upload passes) and ``SET_GPS_GLOBAL_ORIGIN``
+  (it would move the local frame, and with it the state, under the fence).
 
 A refused command is never forwarded: the sender gets a ``COMMAND_ACK`` with
 ``MAV_RESULT_DENIED`` (a mission item a ``MISSION_ACK`` ``MAV_MISSION_DENIED``:
@@ -47,9 +49,10 @@ from rta_mavlink.mavlink_io import mavlink
 from rta_mavlink.setpoints import Home
 
 COMMAND_TYPES = ("COMMAND_LONG", "COMMAND_INT")
-# every type the policy decides on; SET_GPS_GLOBAL_ORIGIN moves the local frame under the fence (refused)
 # MISSION_ITEM(_INT) for ArduPilot's guided go-to (current = 2) and altitude change (current = 3)
 MISSION_ITEM_TYPES = ("MISSION_ITEM", "MISSION_ITEM_INT")
+# types the policy decides on besides estimates, parameters and unknown ids (policed); SET_GPS_GLOBAL_ORIGIN
+# moves the local frame under the fence (refused)
 POLICED_TYPES = (*COMMAND_TYPES, *MISSION_ITEM_TYPES, "SET_MODE", "MISSION_SET_CURRENT", "SET_GPS_GLOBAL_ORIGIN")
 UNKNOWN_PREFIX = "UNKNOWN_"  # pymavlink's type for a message id its dialect does not know
 # What the autopilot fuses into its position, velocity or height estimate: from the offboard side they would move
