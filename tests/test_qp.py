@@ -1,4 +1,9 @@
-"""QP layer: both backends against quadprog, infeasibility, non-finite data, jit/vmap/scan."""
+"""QP layer: both backends against quadprog, infeasibility, non-finite data, jit/vmap/scan.
+
+The random-problem tests solve 55 problems of each kind for 8 of the 20 problem shapes in CI
+(``RTA_LONG=1``: all 20, 1100 problems of each kind)."""
+
+import os
 
 import numpy as np
 import pytest
@@ -12,10 +17,18 @@ quadprog = pytest.importorskip("quadprog")
 from rta_service import status as st
 from rta_service.qp import OSQPSolver, QPSolution, solve_qp, solve_qp_jax, verify
 
-SHAPES = [(1, 0), (1, 3), (2, 0), (2, 5), (3, 6), (3, 10), (3, 16), (4, 8), (5, 12),
-          (5, 30), (6, 20), (7, 4), (8, 15), (8, 30), (3, 1), (4, 25), (6, 2), (2, 30),
-          (7, 18), (1, 12)]
+ALL_SHAPES = [(1, 0), (1, 3), (2, 0), (2, 5), (3, 6), (3, 10), (3, 16), (4, 8), (5, 12),
+              (5, 30), (6, 20), (7, 4), (8, 15), (8, 30), (3, 1), (4, 25), (6, 2), (2, 30),
+              (7, 18), (1, 12)]
 PER_SHAPE = 55  # 20 shapes x 55 = 1100 problems of each kind
+# Each (nz, p) is one XLA compile of the vmapped solver (1-3 s on two cores; the 55 problems take
+# 0.1 s): the CI profile solves the problems of 8 of the shapes, the edge ones (no rows, one row,
+# one variable, fewer rows than variables, the most rows and variables), exactly the problems
+# RTA_LONG=1 solves for them (all 20 shapes are drawn, in order, from the one seeded generator).
+# Not more problems per shape instead: OSQP stops at its iteration cap (SOLVER_FAILED, which a
+# filter treats as a failure) on about 0.3-1.3 % of these random problems with 15-30 rows.
+CI_SHAPES = [(1, 0), (3, 1), (1, 12), (2, 5), (7, 4), (3, 16), (6, 20), (8, 30)]
+SHAPES = ALL_SHAPES if os.environ.get("RTA_LONG") == "1" else CI_SHAPES
 
 
 def _feasible_batch(rng, nz, p, n):
@@ -132,8 +145,10 @@ def _close(z, zr):
 def test_jax_and_osqp_match_quadprog_on_feasible_problems():
     rng = np.random.default_rng(12345)
     n_checked = n_kkt = 0
-    for nz, p in SHAPES:
+    for nz, p in ALL_SHAPES:
         data = _feasible_batch(rng, nz, p, PER_SHAPE)
+        if (nz, p) not in SHAPES:
+            continue
         sol = _vsolve(*data)
         z, status = np.asarray(sol.z), np.asarray(sol.status)
         osqp = OSQPSolver(nz, p)
@@ -152,15 +167,17 @@ def test_jax_and_osqp_match_quadprog_on_feasible_problems():
             assert _close(z[k], zr), (nz, p, k, z[k], zr)
             assert _close(so.z, zr), (nz, p, k, so.z, zr)
             n_checked += 1
-    assert n_checked >= 1000
+    assert n_checked == len(SHAPES) * PER_SHAPE
     assert n_kkt <= 10  # quadprog itself is the reference for all but a few
 
 
 def test_infeasible_problems_are_always_detected():
     rng = np.random.default_rng(54321)
     n_checked = 0
-    for nz, p in SHAPES:
+    for nz, p in ALL_SHAPES:
         data = _infeasible_batch(rng, nz, p, PER_SHAPE)
+        if (nz, p) not in SHAPES:
+            continue
         p = data[2].shape[1]
         status = np.asarray(_vsolve(*data).status)
         assert np.all(status == st.INFEASIBLE), (nz, p, np.bincount(status))
@@ -172,7 +189,7 @@ def test_infeasible_problems_are_always_detected():
             so = osqp.solve(*prob)
             assert so.status == st.INFEASIBLE, (nz, p, k, so.status)
             n_checked += 1
-    assert n_checked >= 1000
+    assert n_checked == len(SHAPES) * PER_SHAPE
 
 
 def _small():
