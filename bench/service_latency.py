@@ -8,10 +8,11 @@ throughput with many agents (pipelined requests to a many-agent service).
 Prints one JSON object. Targets: p50 <= 0.4 ms, p99 <= 1.5 ms, overhead <= 2x.
 
 Audit A/B (docs/audit.md): the same scenario served twice, with and without ``--audit-log``,
-measured in interleaved rounds (the order alternating), medians over the rounds: the round trip
-over Zenoh and, in this process, a ``ServiceHost``'s own time per request (``handle_filter``,
-with the writer thread running beside it). Target: the audit costs <= 10 % of the service's
-time per request.
+measured in interleaved rounds (the order alternating), medians over the rounds: over Zenoh the
+round trip and each service process' CPU per request (all its threads, from /proc, summed over its
+rounds: the service's whole time per request, transport included) and, in this process, a
+``ServiceHost``'s own time per request (``handle_filter`` alone, the bare decision, with the
+writer thread running beside it). Target: the audit costs <= 10 % of the service's time per request.
 
     python bench/service_latency.py [--scenario inspection] [--n 3000]
     python bench/service_latency.py --audit-only [--rounds 10] [--n 3000]
@@ -253,9 +254,15 @@ def audit_ab_zenoh(c, spec: str, cfg_path: str, n: int, rounds: int, tmpdir: str
         for m in procs:
             paced(calls[m], 200, 0.001)
         p50 = {"off": [], "on": []}
+        cpu_s = {"off": 0.0, "on": 0.0}  # each service process' CPU (every thread) during its own rounds
         for r in range(rounds):
             for mode in (("off", "on") if r % 2 == 0 else ("on", "off")):
+                c0 = process_cpu_s(procs[mode].pid)
                 p50[mode].append(float(np.percentile(paced(calls[mode], n, 0.001), 50)) * 1e6)
+                # both modes alike: a pause past flush_ms (the round's last records written within the
+                # round), and no status query (it costs the service CPU itself)
+                time.sleep(0.12)
+                cpu_s[mode] += process_cpu_s(procs[mode].pid) - c0
         service = {m: clients[m].status()["counters"][agent]["latency_us"]["p50"] for m in procs}
         audit = clients["on"].status()["audit"]
         if c is None:
@@ -269,12 +276,24 @@ def audit_ab_zenoh(c, spec: str, cfg_path: str, n: int, rounds: int, tmpdir: str
             except subprocess.TimeoutExpired:
                 p.kill()
     off, on = float(np.median(p50["off"])), float(np.median(p50["on"]))
-    return {"rounds": rounds, "requests_per_round": n, "rate_hz": 1000, "rtt_p50_off_us": round(off, 1),
+    cpu = {m: cpu_s[m] / (rounds * n) * 1e6 for m in cpu_s}
+    return {"rounds": rounds, "requests_per_round": n, "rate_hz": 1000,
+            "service_process_cpu_off_us_per_request": round(cpu["off"], 1),
+            "service_process_cpu_on_us_per_request": round(cpu["on"], 1),
+            "service_process_cpu_overhead_fraction": round((cpu["on"] - cpu["off"]) / cpu["off"], 4),
+            "rtt_p50_off_us": round(off, 1),
             "rtt_p50_on_us": round(on, 1), "rtt_overhead_us": round(on - off, 1),
             "rtt_overhead_fraction": round((on - off) / off, 4),
             "service_side_p50_off_us": service["off"], "service_side_p50_on_us": service["on"],
             "rounds_off_us": [round(v, 1) for v in p50["off"]], "rounds_on_us": [round(v, 1) for v in p50["on"]],
             "records_written": audit["records_written"], "dropped": audit["dropped"]}
+
+
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, every thread) of process ``pid`` so far, from /proc."""
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def load_scenario(name):

@@ -14,7 +14,11 @@ or none at all), late (round trip over ``--late-ms``, default one period); round
 the achieved rate; how late the sender itself was (to tell a client limit from a service one); the
 service process' RSS over time and its least-squares slope in MB/min, over the whole phase and over
 its second half (the status' latency window, 8192 requests per agent, fills first: up to ~0.3 MB
-per agent, bounded). ``--ramp`` runs one phase
+per agent, bounded); where the service's time goes (``service_cpu_us_per_request``: each of its
+threads' CPU per answered request, from ``/proc``, the filter queries' Python callback being on
+Zenoh's threads; ``service_latency_us``: the host's own time per decision, from the status), and
+this client's CPU per request (it shares the machine). ``--audit`` serves with ``--audit-log``.
+``--ramp`` runs one phase
 per rate on the same service and stops at the first overloaded one: the ``limit`` is the highest
 total rate with nothing lost and at most ``--late-limit`` late.
 
@@ -49,6 +53,35 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds (user + system) of each of ``pid``'s threads so far, summed by thread name with its
+    digits dropped (``rx-0``, ``rx-1`` -> ``rx-``): where the service's time goes, without touching it."""
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as fh:
+                stat = fh.read()
+        except OSError:
+            continue
+        name = stat[stat.index("(") + 1:stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2:].split()
+        key = "".join(ch for ch in name if not ch.isdigit())
+        out[key] = out.get(key, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def cpu_per_request_us(before: dict, after: dict, n: int) -> dict:
+    """Each thread group's CPU per answered request (µs), the busiest first, and the whole process'."""
+    per = {k: (after.get(k, 0.0) - before.get(k, 0.0)) / max(n, 1) * 1e6 for k in after}
+    per = {k: round(v, 1) for k, v in sorted(per.items(), key=lambda kv: -kv[1]) if v > 0}
+    return {"total": round(sum(per.values()), 1), "by_thread": per}
+
+
 def rss_mb(pid: int) -> float | None:
     """The resident set size of ``pid`` in MB (None when it is gone)."""
     try:
@@ -64,15 +97,16 @@ def rss_mb(pid: int) -> float | None:
 class Service:
     """``rta-service serve`` with ``agents`` demo agents on a free loopback port; stopped on exit."""
 
-    def __init__(self, agents: int, filter_kind: str):
+    def __init__(self, agents: int, filter_kind: str, audit: bool = False):
         self.port = free_port()
         self._dir = tempfile.TemporaryDirectory(prefix="rta-soak-")
         cfg = os.path.join(self._dir.name, "soak.toml")
         with open(cfg, "w") as fh:
             fh.write(f'[scenario]\nfactory = "{DEMO}"\noptions = {{ n_agents = {int(agents)} }}\n'
                      f'[filter]\nkind = "{filter_kind}"\n')
+        self.audit_path = os.path.join(self._dir.name, "audit.log") if audit else None
         self.p = subprocess.Popen([sys.executable, "-m", "rta_service.cli", "serve", "--config", cfg, "--service-name", SERVICE,
-                                   "--listen", self.endpoint], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                   "--listen", self.endpoint] + (["--audit-log", self.audit_path] if audit else []), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                                   env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
     @property
@@ -154,6 +188,7 @@ def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: flo
 
     sampler = threading.Thread(target=sample_rss, daemon=True)
     sampler.start()
+    cpu0, client_cpu0 = thread_cpu_s(pid), time.process_time()
     step = 1.0 / (rate * len(agents))
     t0 = time.perf_counter() + 0.05
     stop_at = t0 + seconds + 0.5
@@ -180,6 +215,7 @@ def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: flo
             finished += 1
     stop_rss.set()
     sampler.join(5)
+    cpu1, client_cpu1 = thread_cpu_s(pid), time.process_time()
     ok = out.kind == 1
     rtt_ms = (out.answered[ok] - out.sent[ok]) * 1e3
     late_ms = options.late_ms if options.late_ms is not None else 1e3 / rate
@@ -194,6 +230,10 @@ def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: flo
         "send_lag_ms": _percentiles(lag_ms),
         "rss": rss_report(rss),
         "client_rss_mb": rss_mb(os.getpid()),
+        # where the time goes: the service's threads' CPU per answered request (the filter queries'
+        # Python callback runs on Zenoh's threads), and this client's (it shares the machine)
+        "service_cpu_us_per_request": cpu_per_request_us(cpu0, cpu1, int(ok.sum())),
+        "client_cpu_us_per_request": round((client_cpu1 - client_cpu0) / max(int(ok.sum()), 1) * 1e6, 1),
     }
     return report
 
@@ -228,7 +268,7 @@ def run(options) -> dict:
 
     guard = threading.Timer(options.max_seconds, give_up)
     guard.daemon = True
-    svc = Service(options.agents, options.filter_kind)
+    svc = Service(options.agents, options.filter_kind, options.audit)
     agents = [f"agent{i + 1}" for i in range(options.agents)]
     try:
         guard.start()
@@ -244,6 +284,9 @@ def run(options) -> dict:
             phases, seq0, limit = [], 1, None
             for rate in rates:
                 p = phase(c.session, zenoh, svc.p.pid, agents, rate, options.seconds, options, seq0, abort)
+                st = c.status()  # the host's own time per decision (handle_filter), and the audit's state
+                p["service_latency_us"] = st["counters"][agents[0]]["latency_us"]
+                p["audit"] = {k: st["audit"].get(k) for k in ("enabled", "records_written", "dropped", "pending")}
                 seq0 += p["sent"] // len(agents) + 1
                 phases.append(p)
                 overloaded = (p["unanswered"] > 0 or p["errors"] > 0 or p["unsent"] > 0
@@ -276,6 +319,7 @@ def parse_args(argv: list[str] | None = None):
     p.add_argument("--late-ms", type=float, default=None, help="a round trip over this is late (default: one period)")
     p.add_argument("--late-limit", type=float, default=0.01, help="ramp: the fraction of late requests that overloads, default 0.01")
     p.add_argument("--filter-kind", default="demo", choices=["demo", "explicit_asif"])
+    p.add_argument("--audit", action="store_true", help="serve with --audit-log (in the run's temporary folder)")
     p.add_argument("--rss-period", type=float, default=1.0, help="s between RSS samples, default 1")
     p.add_argument("--max-seconds", type=float, default=None, help="hard stop for the whole run (default: phases + 120 s)")
     p.add_argument("--out", help="also write the JSON report to this file")
