@@ -79,8 +79,12 @@ def _wait_ready(p: subprocess.Popen, timeout: float = 180.0) -> None:
 
 
 def low_latency_ab(spec: str, scenario_toml: str, n: int, rounds: int, spin_us: int) -> dict:
-    """The A/B (module docstring): ``scenario_toml`` is the [scenario]/[filter] part of both configs."""
+    """The A/B (module docstring): ``scenario_toml`` is the [scenario]/[filter] part of both configs;
+    each service has a client session of its own."""
+    import zenoh
+
     from rta_service.service.client import RTAClient
+    from rta_service.service.config import ZenohSettings, zenoh_config
     from rta_service.service.scenario import load_scenario
 
     sc = load_scenario(spec, {"n_agents": 5} if ":" in spec else {})
@@ -93,11 +97,13 @@ def low_latency_ab(spec: str, scenario_toml: str, n: int, rounds: int, spin_us: 
     with tempfile.TemporaryDirectory() as tmp:
         procs = {m: _serve(spec, f"[service]\nspin_us = {s}\n{scenario_toml}", ports[m], f"spin{m}", tmp)[0]
                  for m, s in spins.items()}
+        sessions = []
         try:
             for p in procs.values():
                 _wait_ready(p)
-            first = RTAClient(connect=[f"tcp/127.0.0.1:{ports[m]}" for m in spins], timeout=2.0)
-            clients = {m: RTAClient(session=first.session, service=f"spin{m}", timeout=2.0) for m in spins}
+            for m in spins:
+                sessions.append(zenoh.open(zenoh_config(ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{ports[m]}"]))))
+            clients = {m: RTAClient(session=sess, service=f"spin{m}", timeout=2.0) for m, sess in zip(spins, sessions)}
             for c in clients.values():
                 c.wait_ready(60)
             seq = {m: 0 for m in spins}
@@ -130,8 +136,9 @@ def low_latency_ab(spec: str, scenario_toml: str, n: int, rounds: int, spin_us: 
                     time.sleep(1.0)
                     res["idle_cpu"][mode].append((cpu_seconds(pid) - c0) / (time.perf_counter() - w0))
             same = all(np.array_equal(a, b) for a, b in zip(us["off"], us["on"]))
-            first.close()
         finally:
+            for sess in sessions:
+                sess.close()
             for p in procs.values():
                 p.send_signal(signal.SIGTERM)
             for p in procs.values():

@@ -16,6 +16,12 @@ writer thread running beside it). Target: the audit costs <= 10 % of the service
 
     python bench/service_latency.py [--scenario inspection] [--n 3000]
     python bench/service_latency.py --audit-only [--rounds 10] [--n 3000]
+
+Low-latency A/B (``[service] spin_us``, docs/configuration.md; bench/low_latency_ab.py): one agent
+at 1 kHz against services with and without the option, alternating rounds, p50/p99 and the
+service process's CPU during the loop and over 1 s idle after the spin window.
+
+    python bench/service_latency.py --spin-ab [--spin-us 1500] [--rounds 10] [--n 1000]
 """
 
 from __future__ import annotations
@@ -317,11 +323,19 @@ def main() -> int:
     ap.add_argument("--audit-only", dest="audit_only", action="store_true", help="run only the audit A/B")
     ap.add_argument("--no-zenoh", dest="no_zenoh", action="store_true",
                     help="with --audit-only: the in-process A/B only (no served processes)")
+    ap.add_argument("--spin-ab", dest="spin_ab", action="store_true",
+                    help="run only the low-latency A/B ([service] spin_us; --n: requests per round)")
+    ap.add_argument("--spin-us", dest="spin_us", type=int, default=1500, help="with --spin-ab: the window in µs")
     ap.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--echo-size", type=int, default=300, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.echo:
         echo_main(a.echo, a.echo_size)
+        return 0
+    if a.spin_ab:
+        from low_latency_ab import low_latency_ab, scenario_toml  # bench/, beside this script
+
+        print(json.dumps(low_latency_ab(a.scenario, scenario_toml(a.scenario), a.n, a.rounds, a.spin_us), indent=2))
         return 0
 
     from rta_service.service.client import RTAClient
