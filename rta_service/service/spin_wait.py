@@ -2,8 +2,8 @@
 
 A thread that blocks between requests sleeps: its CPU halts (on a VM it goes back to the
 hypervisor), other work runs there, and the next decision starts with cold caches and branch
-predictors. Measured in one process on this project's 2-core VM (inspection filter,
-``ServiceHost.handle_filter``, p50): 59 µs back-to-back, 226 µs after each 0.9 ms sleep, 110 µs
+predictors. Measured in one process on this project's 2-core VM, loaded by other work (load
+average 8 to 10; inspection filter, ``ServiceHost.handle_filter``, p50): 59 µs back-to-back, 226 µs after each 0.9 ms sleep, 110 µs
 after 0.9 ms of busy-polling an empty Zenoh channel, 225 µs after 0.9 ms of ``time.sleep(0)``
 turns (a system call on every turn is as cold as sleeping). At 1 kHz every request is a call
 after such a pause.
