@@ -568,3 +568,55 @@ def test_addressing_of_setpoints():
         with pytest.raises(S.SetpointRefused) as e:
             S.addressed(_packed(velocity(1.0, target=target)), 1, others)
         assert e.value.reason == reason
+
+
+# ---------------------------------------------------------------------------------------------- unreadable
+def test_a_message_the_bridge_cannot_judge_is_refused_and_the_bridge_keeps_running(monkeypatch):
+    """Defect: an exception other than a refusal in the setpoint parser or the command policy killed the offboard
+    thread (the whole bridge stopped). It is now that message's refusal (``unreadable``): a setpoint holds, a
+    command gets DENIED, nothing reaches the autopilot, and the next good setpoint flies again."""
+    from rta_mavlink import bridge as bridge_module
+
+    r = Rig(x0=(-10.0, -10.0, -5.0, 0.0, 0.0, 0.0))
+    try:
+        def broken_parse(*a, **k):
+            raise IndexError("a parser bug")
+
+        def broken_check(*a, **k):
+            raise KeyError("a policy bug")
+
+        monkeypatch.setattr(bridge_module.S, "parse", broken_parse)
+        monkeypatch.setattr(bridge_module.C, "check", broken_check)
+        since = time.monotonic()
+        for _ in range(5):
+            r.offboard.send(velocity(0.7))
+            r.offboard.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 1, 0, 0, 0, 0, 0, 0))
+            time.sleep(0.02)
+        ack = r.offboard.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.result == M.MAV_RESULT_DENIED, 3)
+        assert ack.command == M.MAV_CMD_REQUEST_MESSAGE
+        time.sleep(0.1)
+        assert r.bridge.running
+        assert not _moving(r.autopilot.messages(since=since)) and not r.autopilot.messages("COMMAND_LONG", since)
+        assert r.bridge.counters.refused["unreadable"] >= 10 and r.bridge.counters.hold_reasons["unreadable"] >= 1
+        monkeypatch.undo()
+        since = time.monotonic()
+        end = time.monotonic() + 5
+        while time.monotonic() < end and not [m for m in r.autopilot.messages(S.LOCAL_TYPE, since) if abs(m.vx - 0.7) < 1e-6]:
+            r.offboard.send(velocity(0.7))
+            time.sleep(0.02)
+        assert [m for m in r.autopilot.messages(S.LOCAL_TYPE, since) if abs(m.vx - 0.7) < 1e-6]
+    finally:
+        r.close()
+
+
+@pytest.mark.parametrize("argv, passes", [([], False), (["--pass-estimates"], True)])
+def test_pass_estimates_is_off_unless_the_flag_is_given(argv, passes):
+    import argparse
+
+    from rta_mavlink import bridge_cli
+
+    p = argparse.ArgumentParser()
+    bridge_cli.add_flags(p)
+    run = bridge_cli.options_from_args(p.parse_args(["--offboard", "udpin:127.0.0.1:9", "--autopilot",
+                                                     "udpout:127.0.0.1:9", *argv]))
+    assert run.bridge.pass_estimates is passes

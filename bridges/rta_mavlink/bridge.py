@@ -238,10 +238,13 @@ class Bridge:
             msg = S.addressed(msg, self.state.system, self.state.foreign > 0)
             sp = S.parse(msg, x[:3] if x is not None else np.zeros(3), self.state.fresh_yaw(), self.state.home,
                          self.options.limits)
-        except S.SetpointRefused as exc:
-            self.counters.refused[exc.reason] += 1
+        except Exception as exc:  # noqa: BLE001 - a refusal, or a message the parser could not read: never forwarded
+            reason = exc.reason if isinstance(exc, S.SetpointRefused) else "unreadable"
+            if reason == "unreadable":
+                log.exception("a %s the bridge could not read: refused", msg.get_type())
+            self.counters.refused[reason] += 1
             self._latest = None  # the previous setpoint is not to be kept alive by fill-ins either
-            self._hold(exc.reason, f"refused {exc.reason}")
+            self._hold(reason, f"refused {reason}")
             return
         self._latest, self._latest_at = sp, time.monotonic()
         self._decide(sp, t_in)
@@ -250,16 +253,21 @@ class Bridge:
         """A command (or mode change) forwarded only if the policy passes it (rta_mavlink.commands); refused:
         COMMAND_ACK DENIED to the sender, a STATUSTEXT, nothing to the autopilot."""
         hb = self.state.heartbeat
-        vehicle = C.Vehicle(self.state.system, hb.autopilot if hb is not None else None, self.state.foreign > 0,
-                            None if (x := self.state.fresh_state()) is None else x[:3], self.state.home,
-                            self.path_check, int(self.options.scenario_options.get("n_vehicles", 1)),
-                            hb.custom_mode if hb is not None else None)
         try:
+            vehicle = C.Vehicle(self.state.system, hb.autopilot if hb is not None else None, self.state.foreign > 0,
+                                None if (x := self.state.fresh_state()) is None else x[:3], self.state.home,
+                                self.path_check, int(self.options.scenario_options.get("n_vehicles", 1)),
+                                hb.custom_mode if hb is not None else None)
             C.check(msg, vehicle, self.options.pass_estimates)
-        except C.CommandRefused as exc:
-            self.counters.refused[exc.reason] += 1
-            what = C.command_name(msg.command) if msg.get_type() in C.COMMAND_TYPES else msg.get_type()
-            self._text("warning", f"RTA refused {what.removeprefix('MAV_CMD_')}: {exc.reason}")
+        except Exception as exc:  # noqa: BLE001 - a refusal, or one the policy could not judge: not forwarded
+            reason = exc.reason if isinstance(exc, C.CommandRefused) else "unreadable"
+            if reason == "unreadable":
+                log.exception("a %s the command policy could not judge: refused", msg.get_type())
+            self.counters.refused[reason] += 1
+            what = msg.get_type()
+            if what in C.COMMAND_TYPES:
+                what = C.command_name(getattr(msg, "command", -1))
+            self._text("warning", f"RTA refused {what.removeprefix('MAV_CMD_')}: {reason}")
             reply = C.denied_reply(msg)  # COMMAND_ACK / MISSION_ACK denied, so the sender knows
             if reply is not None:
                 sysid, compid = self._target()

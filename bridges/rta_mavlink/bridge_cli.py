@@ -90,7 +90,7 @@ def options_from_args(args: argparse.Namespace) -> RunOptions:
         rate=_positive("--rate", args.rate, 50.0), deadline=_positive("--deadline", args.deadline, 0.1),
         offboard_timeout=_positive("--offboard-timeout", args.offboard_timeout, 0.5),
         state_timeout=_positive("--state-timeout", args.state_timeout, 0.2),
-        scenario_options=opts, zenoh_config=args.zenoh_config)
+        scenario_options=opts, zenoh_config=args.zenoh_config, pass_estimates=args.pass_estimates)
     if args.zenoh_config:
         from rta_service.service.config import zenoh_file_config
 
@@ -136,6 +136,9 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                    help="no setpoint for this long holds, in s (default 0.5)")
     p.add_argument("--state-timeout", dest="state_timeout", type=float,
                    help="no LOCAL_POSITION_NED for this long holds, in s (default 0.2)")
+    p.add_argument("--pass-estimates", dest="pass_estimates", action="store_true",
+                   help="forward external estimates (VISION_POSITION_ESTIMATE, ODOMETRY, GPS_INPUT, ...) from the "
+                        "offboard side: for a trusted source only (docs/mavlink.md)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until a signal)")
     p.add_argument("--log-level", dest="log_level", default="warning")
 
