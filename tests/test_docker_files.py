@@ -286,8 +286,10 @@ def test_install_steps_in_a_fresh_venv_serve_and_answer_status(tmp_path):
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     assert sorted(p.name for p in wheels.iterdir()) == ["rta_service-0.1.0-py3-none-any.whl"]
     assert sorted(p.name for p in (cache / "fmu").glob("*.fmu")) == ["cwh-fmi3.fmu", "cwh.fmu"]
-    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import rta_service, rta_mavlink; "
-                            "print(rta_service.__file__); print(rta_mavlink.__file__)"],
+    # where each package resolves, found as an import finds it but without running it (importing
+    # rta_service imports JAX, seconds): every rta-service command below imports both (its parser)
+    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import importlib.util as u; "
+                            "print(u.find_spec('rta_service').origin); print(u.find_spec('rta_mavlink').origin)"],
                            capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert where.returncode == 0, where.stderr
     assert all(line.startswith(str(venv)) for line in where.stdout.split()), where.stdout  # the wheel, not the repo
