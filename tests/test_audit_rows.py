@@ -101,16 +101,17 @@ def test_nothing_of_a_decision_is_held_after_put(tmp_path):
 
 
 def test_a_queued_row_holds_nothing_the_garbage_collector_follows():
-    """A queued decision is untracked by its second collection (its inner tuples at the first, the
-    row at the next), never promoted to the oldest generation; the previous queue kept every reply's
-    dict and lists tracked until the writer came, and they were walked and promoted."""
+    """A queued decision is untracked by the first collection that finds it (its own objects are a
+    tuple and bytes; its name tuples are interned), never promoted; the previous queue kept every
+    reply's dict and lists tracked until the writer came, and they were walked and promoted."""
     ring = R.RowRing(64)
+    ring.put(_decision(1))
+    gc.collect()  # the interned name tuples: untracked once, for good
     for i in range(40):
         ring.put(_decision(i))
-    gc.collect(0)
-    gc.collect(1)
+    gc.collect()
     queued = [r for r in ring._rows if r is not None]
-    assert len(queued) == 40
+    assert len(queued) == 41
     assert not any(gc.is_tracked(r) for r in queued)
 
 

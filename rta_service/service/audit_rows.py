@@ -8,14 +8,15 @@ them back from memory gone cold, then freed them: 5 to 10 µs of CPU a record, t
 deciding threads through the interpreter lock. Here the deciding thread copies what it decided,
 while it is still in cache, into one flat tuple a row in a preallocated ring: ``x`` and ``u_des``
 as their float64 bytes (``tobytes``: one ``memcpy`` each), the reply's ``u`` and constraint
-values as tuples of floats, its ``active`` as a tuple of names, the scalars as they are. A row
-holds no container the collector has to follow (bytes, strings and numbers are not tracked; its
-inner tuples are untracked at their first collection, the row at its second), so nothing reaches
-the oldest generation, and the reply dict is garbage as soon as the reply is sent, as with the log
-off.
+values as little-endian float64 bytes (one ``struct.pack`` each), its ``active`` rows' and its
+values' and its stale parts' names as interned tuples (one object a distinct set), the scalars as they are. A row's
+own objects are its tuple and its bytes: it holds no container the collector has to follow (bytes,
+strings and numbers are not tracked; the row is untracked at its first collection that finds it),
+so nothing reaches the oldest generation, and the reply dict is garbage as soon as the reply is
+sent, as with the log off.
 
 The writer takes a whole run of consecutive rows at once: one transposition of the tuples, one
-``bytes.join`` a vector field, one ``struct.pack`` for ``u`` and for the values: the columns of
+``bytes.join`` a vector field: the columns of
 :func:`~rta_service.service.audit_format.columns`'s format-2 block, the same bytes
 (``tests/test_audit_rows.py`` compares them frame for frame).
 
@@ -124,16 +125,39 @@ class RowRing:
         return taken_rows, lost
 
 
+_PACKERS: dict[int, struct.Struct] = {}  # "<nd" by length: a row's u and values as little-endian float64 bytes
+_INTERNED: dict[tuple, tuple] = {}  # name tuples (active rows, values' names): one object a distinct tuple
+INTERNED_MAX = 4096  # beyond this many distinct tuples, a row keeps its own
+
+
+def _f64s(v) -> bytes:
+    n = len(v)
+    packer = _PACKERS.get(n)
+    if packer is None:
+        packer = _PACKERS.setdefault(n, struct.Struct(f"<{n}d"))
+    return packer.pack(*v)
+
+
+def _interned(names: tuple) -> tuple:
+    got = _INTERNED.get(names)
+    if got is not None:
+        return got
+    if len(_INTERNED) < INTERNED_MAX:
+        _INTERNED[names] = names
+    return names
+
+
 def _fast_row(kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at) -> tuple:
-    """A record as a fast row, or :class:`Slow` (raises for a reply that is not a reply)."""
+    """A record as a fast row, or :class:`Slow` (raises for a reply that is not a reply). A row's own
+    objects are the row tuple and bytes (untracked by the GC); the name tuples are interned."""
     if reply is None or x is None or u_des is None or x.dtype is not _F64 or u_des.dtype is not _F64 \
             or x.ndim != 1 or u_des.ndim != 1:
         return Slow((kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at))
     values = reply["values"]
     stale = reply.get("stale")
-    return (kind, op, agent, seq, t, at, dt, tuple(reply["active"]), reply["status"], reply["fallback"],
-            reply["intervening"], reply["latency_us"], None if stale is None else tuple(stale), code, message,
-            tuple(values), tuple(values.values()), tuple(reply["u"]), x.tobytes(), u_des.tobytes())
+    return (kind, op, agent, seq, t, at, dt, _interned(tuple(reply["active"])), reply["status"], reply["fallback"],
+            reply["intervening"], reply["latency_us"], None if stale is None else _interned(tuple(stale)), code, message,
+            _interned(tuple(values)), _f64s(values.values()), _f64s(reply["u"]), x.tobytes(), u_des.tobytes())
 
 
 def columns(rows: list, records: range) -> dict:
@@ -145,13 +169,11 @@ def columns(rows: list, records: range) -> dict:
     s = dict(zip(_SCALARS, fields))
     names, values, u, x, u_des = fields[_N_SCALARS:]
     index = {k: i for i, k in enumerate(dict.fromkeys(names))}
-    flat_values = list(itertools.chain.from_iterable(values))
-    flat_u = list(itertools.chain.from_iterable(u))
     cols = {"record": list(records), "kind": s["kind"], "op": s["op"], "agent": s["agent"], "seq": s["seq"],
             "t": s["t"], "at": s["at"], "dt": s["dt"], "x": [_lengths(x, 8), _joined(x)],
             "u_des": [_lengths(u_des, 8), _joined(u_des)],
-            "u": [_lengths(u, 1), struct.pack(f"<{len(flat_u)}d", *flat_u)],
-            "values": [list(map(index.__getitem__, names)), struct.pack(f"<{len(flat_values)}d", *flat_values)],
+            "u": [_lengths(u, 8), b"".join(u)],
+            "values": [list(map(index.__getitem__, names)), b"".join(values)],
             "active": s["active"], "status": s["status"], "fallback": s["fallback"],
             "intervening": s["intervening"], "latency_us": s["latency_us"], "stale": s["stale"], "code": s["code"],
             "message": s["message"]}  # the order of audit_format.columns: the same bytes
@@ -181,7 +203,8 @@ def _as_record(row) -> tuple:
         return tuple(row)
     (kind, op, agent, seq, t, at, dt, active, status, fallback, intervening, latency, stale, code, message,
      names, values, u, x, u_des) = row
-    reply = {"u": u, "values": dict(zip(names, values)), "active": active, "status": status, "fallback": fallback,
-             "intervening": intervening, "latency_us": latency, "stale": stale}
+    reply = {"u": np.frombuffer(u, dtype="<f8").tolist(),
+             "values": dict(zip(names, np.frombuffer(values, dtype="<f8").tolist(), strict=True)), "active": active,
+             "status": status, "fallback": fallback, "intervening": intervening, "latency_us": latency, "stale": stale}
     return (kind, op, agent, seq, t, np.frombuffer(x, dtype=_F64), np.frombuffer(u_des, dtype=_F64), dt, reply, code,
             message, at)
