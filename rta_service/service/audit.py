@@ -1,13 +1,13 @@
 """The decision audit log's writer: a record per decision, written off the hot path, rotated by size.
 
-The deciding thread calls :meth:`AuditLog.put` with a small tuple of references (the request's own
-arrays and the reply dict, which nothing changes afterwards): no encoding, no I/O, no lock; it
-appends to a bounded deque and, once ``flush_records`` are pending, sets an event. The writer
-thread wakes on that event or after ``flush_ms``, takes every pending record, numbers them
-(``record``: one counter per service run, so a file's records are in decision order), encodes them
-as one column block (:func:`~rta_service.service.audit_format.columns`: a field's values for the
-whole block at once, so the writer's CPU, taken from the deciding threads by the interpreter lock,
-is a few C loops a block rather than Python work a record) and writes it with one ``os.write``.
+The deciding thread calls :meth:`AuditLog.put` with the record's tuple: it is copied at once into
+the next row of a preallocated ring (:mod:`~rta_service.service.audit_rows`: no encoding, no I/O,
+no lock, nothing of the request or the reply held afterwards) and, once ``flush_records`` are
+pending, an event is set. The writer thread wakes on that event or after ``flush_ms``, takes every
+published row in claim order, numbers them (``record``: one counter per service run, so a file's
+records are in decision order), encodes them as one column block (a field's values for the whole
+block at once, so the writer's CPU, taken from the deciding threads by the interpreter lock, is a
+few C loops a block rather than Python work a record) and writes it with one ``os.write``.
 
 Failure never reaches a decision: a full queue (the writer fell behind), a failed write (a full or
 failing disk) or a closed log count the record as **dropped** (the status' ``audit`` section, a
