@@ -175,3 +175,39 @@ def test_the_flag_helper_is_checked(text):
         flags.spin_us("--spin-us", text)
     assert ei.value.key == "--spin-us"
     assert flags.spin_us("--spin-us", " 1500 ") == 1500 and flags.spin_us("--spin-us", None) is None
+
+
+def test_a_service_with_zenoh_lowlatency_links_leads_and_answers(tmp_path):
+    """Defect: with the lowlatency ``[zenoh] extra`` this document suggests, eclipse-zenoh 1.10.2's
+    ``session.info.transports()`` panicked in the replica election's thread on the first lowlatency link:
+    the service never became leader, so it never answered."""
+    port = free_port()
+    cfg = tmp_path / "ll.toml"
+    cfg.write_text("[service]\nname = 'lowlat'\n[filter]\nkind = 'demo'\n[zenoh]\nextra = { "
+                   "\"transport/unicast/lowlatency\" = true, \"transport/unicast/qos/enabled\" = false }\n")
+    client_cfg = tmp_path / "client.json5"
+    client_cfg.write_text('{ transport: { unicast: { lowlatency: true, qos: { enabled: false } } } }')
+    proc = Proc(["serve", "--scenario", DEMO, "--config", str(cfg), "--listen", ep(port)], tmp_path)
+    try:
+        proc.wait_line("READY", READY_TIMEOUT)
+        with RTAClient(connect=[ep(port)], service="lowlat", timeout=2.0, zenoh_config_file=str(client_cfg)) as c:
+            c.wait_ready(READY_TIMEOUT)
+            r = c.filter("agent1", SC.initial_state(), [0.5, 0.0], SC.dt, t=0.0, seq=1)
+            assert r.status == "ok" and np.all(np.isfinite(r.u))
+            assert c.status()["replica"]["role"] == "leader"
+    finally:
+        assert proc.stop() == 0, proc.stderr()
+
+
+def test_the_spin_us_flag_overrides_the_file(tmp_path):
+    from rta_service import cli as top_cli
+    from rta_service.service.cli import build_config
+
+    f = tmp_path / "spin.toml"
+    f.write_text("[service]\nspin_us = 200\n")
+    parse = top_cli.build_parser().parse_args
+    assert build_config(parse(["serve", "--scenario", DEMO, "--config", str(f)])).spin_us == 200
+    assert build_config(parse(["serve", "--scenario", DEMO, "--config", str(f), "--spin-us", "1500"])).spin_us == 1500
+    assert build_config(parse(["serve", "--scenario", DEMO])).spin_us == 0
+    with pytest.raises(C.ConfigError, match="--spin-us"):
+        build_config(parse(["serve", "--scenario", DEMO, "--spin-us", "1e3"]))

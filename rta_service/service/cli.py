@@ -90,6 +90,9 @@ def build_config(args) -> ServiceConfig:
         cfg.warmup = False
     if args.watchdog_period is not None:
         cfg.watchdog_period = args.watchdog_period
+    spin = flags.spin_us("--spin-us", getattr(args, "spin_us", None))
+    if spin is not None:
+        cfg.spin_us = spin
     audit_flags(args, cfg)
     return cfg
 
@@ -232,6 +235,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--part-deadline", dest="part_deadline", action="append", metavar="PART=SECONDS",
                    help="deadline of one state part (an agent's slice, or 'shared') used by every decision (repeatable)")
     p.add_argument("--watchdog-period", dest="watchdog_period", type=float, help="watchdog check period in seconds")
+    flags.add_spin_us(p)
     flags.add_zenoh(p, listen_help=f"Zenoh listen endpoint (default {DEFAULT_LISTEN})",
                     connect_help="Zenoh peer/router endpoint to connect to", mode=True, no_listen=True)
     flags.add_lease(p, default_text=f"[zenoh] lease_ms, else {DEFAULT_LEASE_MS}")

@@ -290,8 +290,18 @@ class ReplicaElection:
     def _connected_now(self) -> bool:
         """Whether the session has an open transport (a router, peer or client) right now: asked of
         Zenoh, not taken from the transport events, which may come after the token withdrawals of the
-        same lost link. (``peers_zid`` would miss a client-mode session connected to this peer.)"""
-        return bool(list(self.session.info.transports()))
+        same lost link. (``peers_zid`` would miss a client-mode session connected to this peer.)
+        eclipse-zenoh 1.10.2's ``transports()`` panics on a lowlatency link ("there is no reactor
+        running"); then the transport events' own count answers (a panic would end this thread,
+        and with it every promotion: the service would never answer)."""
+        try:
+            return bool(list(self.session.info.transports()))
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException:  # noqa: BLE001 - pyo3's PanicException derives from BaseException
+            log.debug("session.info.transports() failed; using the transport events", exc_info=True)
+            with self._cv:
+                return bool(self._transports)
 
     def _run(self) -> None:
         while (d := self._next_decision()) is not None:
