@@ -261,8 +261,9 @@ class PackedLayout:
             else:
                 named = [labels[c] if p < 0 else f"{labels[c]}@{int(p)}" for c, p in zip(cols.tolist(), pts.tolist())]
             ends = np.searchsorted(rows, np.arange(len(flags) + 1)).tolist()  # row i's entries: ends[i]:ends[i+1]
-            for i in np.unique(rows).tolist():
-                active[i] = tuple(named[ends[i]:ends[i + 1]])
+            for i in range(len(flags)):
+                if ends[i] != ends[i + 1]:
+                    active[i] = tuple(named[ends[i]:ends[i + 1]])
         mode = [MODE_NAMES[f[3]] for f in flags]  # a code that is not one raises KeyError, as in result()
         h, phi = out[:, self._h], out[:, self._phi]
         finite = np.isfinite(out[:, self.u]).all(axis=1) & np.isfinite(h).all(axis=1)

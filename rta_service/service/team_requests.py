@@ -159,6 +159,7 @@ class TeamRequests:
         self._groups = self._group_agents()
         self._order = {a: i for i, a in enumerate(host.agent_names)}  # the one order agents' locks are taken in
         self._rows = {k: {a: i for i, a in enumerate(names)} for k, names in set(self._groups.values())}
+        self._in_order = {k: list(range(len(names))) for k, names in set(self._groups.values())}
         self._group_bounds: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # group key -> (lo, hi), (N, m)
         for key, _ in self._groups.values():
             self._team_locks.setdefault(key, threading.Lock())
@@ -378,13 +379,16 @@ class TeamRequests:
         rows = self._rows[key]
         idx = [rows[m.name] for m in part]
         U = np.zeros((len(names), self.host.control_dim))
-        U[idx] = [m.u_des for m in part]
+        for i, m in zip(idx, part):
+            U[i] = m.u_des
         layout = team.filt._packing
         with self._team_locks[key]:  # two team requests on parts of one group share its TeamFilter
             # each agent's own filter state in (the members not asked for: theirs, and their rows dropped)
             team._flat = np.stack([self.host.agents[a].rta._flat for a in names])
             try:
-                out = team.decide(req.x, U, req.dt)[idx]  # the members' rows, in their order
+                out = team.decide(req.x, U, req.dt)
+                if len(idx) != len(names) or idx != self._in_order[key]:
+                    out = out[idx]  # the members' rows, in their order
                 decoded = layout.rows(out)
             except Exception:  # noqa: BLE001 - e.g. invalid_input: each agent alone says what it is
                 log.debug("team program refused; deciding alone", exc_info=True)
