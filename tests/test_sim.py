@@ -1,5 +1,6 @@
 """Simulation: scan and loop modes agree; every zoo configuration stays safe; the CLI writes its files."""
 
+import functools
 import json
 
 import jax
@@ -15,6 +16,14 @@ from rta_service.zoo import get_scenario
 KINDS = ("explicit_asif", "explicit_simplex", "implicit_asif", "implicit_simplex")
 
 
+@functools.lru_cache(maxsize=None)
+def _scan(name, kind, steps):
+    """The scan the loop tests compare with, in 3 chunks, run once per configuration for all of them
+    (its compile is most of a test: 13-19 s loaded for the inspection's; chunking changes nothing,
+    test_chunked_scan_equals_single_scan)."""
+    return simulate_scan(get_scenario(name), kind=kind, steps=steps, chunks=3)
+
+
 @pytest.mark.parametrize("name,kind,steps", [
     ("inspection", "explicit_asif", 150),
     ("docking-2d", "implicit_asif", 60),
@@ -23,7 +32,7 @@ KINDS = ("explicit_asif", "explicit_simplex", "implicit_asif", "implicit_simplex
 ])
 def test_scan_and_loop_agree(name, kind, steps):
     sc = get_scenario(name)
-    a = simulate_scan(sc, kind=kind, steps=steps, chunks=3)
+    a = _scan(name, kind, steps)
     b = simulate_loop(sc, kind=kind, steps=steps)
     np.testing.assert_allclose(a.xs, b.xs, rtol=0, atol=1e-9 * (1 + np.abs(a.xs).max()))
     np.testing.assert_allclose(a.us, b.us, atol=1e-9)
@@ -35,7 +44,7 @@ def test_scan_and_loop_agree(name, kind, steps):
 def test_team_loop_agrees_with_scan(name, kind, steps):
     # one TeamFilter call per step (all agents vmapped) decides as the per-agent calls do
     sc = get_scenario(name)
-    a = simulate_scan(sc, kind=kind, steps=steps)
+    a = _scan(name, kind, steps)
     b = simulate_loop(sc, kind=kind, steps=steps, team=True)
     assert b.mode == "loop-team"
     np.testing.assert_allclose(a.xs, b.xs, rtol=0, atol=1e-9 * (1 + np.abs(a.xs).max()))
