@@ -22,6 +22,13 @@ at 1 kHz against services with and without the option, alternating rounds, p50/p
 service process's CPU during the loop and over 1 s idle after the spin window.
 
     python bench/service_latency.py --spin-ab [--spin-us 1500] [--rounds 10] [--n 1000]
+
+Team requests (docs/protocol.md, "Team requests"; bench/team_latency.py): in one run a 5-deputy
+team step's round trip p50 (target <= 1 ms) and agent decisions/s for ``--many`` deputies with the
+real inspection filter (target >= 20,000/s), each against single requests; ``--baseline DIR``: an
+earlier source tree's service measured in the same blocks (same-run A/B).
+
+    python bench/service_latency.py --team [--many 64] [--baseline DIR]
 """
 
 from __future__ import annotations
@@ -326,12 +333,18 @@ def main() -> int:
     ap.add_argument("--spin-ab", dest="spin_ab", action="store_true",
                     help="run only the low-latency A/B ([service] spin_us; --n: requests per round)")
     ap.add_argument("--spin-us", dest="spin_us", type=int, default=1500, help="with --spin-ab: the window in µs")
+    ap.add_argument("--team", action="store_true", help="run only the team-request measurement (bench/team_latency.py)")
+    ap.add_argument("--baseline", metavar="DIR", help="with --team: an earlier source tree, measured in the same run")
     ap.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--echo-size", type=int, default=300, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.echo:
         echo_main(a.echo, a.echo_size)
         return 0
+    if a.team:
+        from team_latency import main as team_main  # bench/, beside this script
+
+        return team_main(["--many", str(a.many)] + (["--baseline", a.baseline] if a.baseline else []))
     if a.spin_ab:
         from low_latency_ab import low_latency_ab, scenario_toml  # bench/, beside this script
 

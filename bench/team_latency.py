@@ -75,7 +75,7 @@ def wait_team_program(c, u: dict, x, dt: float, timeout: float = 600.0) -> float
     raise RuntimeError("the team program did not become ready")
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=300, help="5-deputy steps per side (over all blocks)")
     ap.add_argument("--blocks", type=int, default=5, help="interleaved blocks")
@@ -83,7 +83,7 @@ def main() -> int:
     ap.add_argument("--many-steps", type=int, default=100, help="team steps of the many deputies (over all blocks)")
     ap.add_argument("--encoding", default="msgpack", choices=("json", "msgpack"))
     ap.add_argument("--baseline", metavar="DIR", help="a source tree of an earlier version, measured in the same run")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
 
     from rta_service.service.client import RTAClient
     from rta_service.service.scenario import load_scenario
