@@ -32,7 +32,8 @@ is ready the group is decided agent by agent, with the same bits. The reply's ``
 many agents a team program decided. The team program gives each agent the bits its own
 filter gives (tested), so the audit log's per-agent ``decide`` records (op ``team``) are recomputed
 by replay like single decisions. Every command is checked: finite, of the control size and within
-the agent filter's bounds, else the agent gets the internal-error fail-safe. Agents' locks are taken
+the agent filter's bounds, else the agent gets the internal-error fail-safe (a team program's rows
+checked and decoded over the whole batch with numpy, not agent by agent). Agents' locks are taken
 in the host's agent order (one order for every team request; the other paths take one lock).
 """
 
