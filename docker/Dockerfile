@@ -10,6 +10,7 @@ RUN apt-get update \
 WORKDIR /src
 COPY pyproject.toml README.md /src/
 COPY rta_service /src/rta_service
+COPY rta_service_testing /src/rta_service_testing
 COPY bridges /src/bridges
 COPY fmu /src/fmu
 COPY docker/install.sh /usr/local/bin/rta-install
