@@ -7,6 +7,7 @@ ports are free ports chosen by the test.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -409,8 +410,9 @@ def test_inspection_closed_loop_through_service(logdir):
     try:
         with RTAClient(connect=[ep(port)], timeout=5.0) as c:
             c.wait_ready(READY_TIMEOUT)
-            violations, _ = run_closed_loop(sc, c, 200)
-        assert violations == 0
+            # 60 steps (the inspection intervenes from the first) in CI; the 200 of before with RTA_LONG=1
+            violations, interventions = run_closed_loop(sc, c, 200 if os.environ.get("RTA_LONG") == "1" else 60)
+        assert violations == 0 and interventions > 0
     finally:
         assert proc.stop() == 0
 
