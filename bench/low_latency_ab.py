@@ -25,6 +25,8 @@ import time
 
 import numpy as np
 
+from service_latency import wait_ready as _wait_ready  # bench/, beside this script
+
 _TICK = os.sysconf("SC_CLK_TCK")
 
 
@@ -66,16 +68,6 @@ def _serve(spec: str, cfg_text: str, port: int, name: str, tmp: str) -> tuple[su
                           "--listen", f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                          text=True, env=env)
     return p, path
-
-
-def _wait_ready(p: subprocess.Popen, timeout: float = 180.0) -> None:
-    end = time.monotonic() + timeout
-    for line in p.stdout:
-        if line.startswith("READY"):
-            return
-        if time.monotonic() > end:
-            break
-    raise RuntimeError(f"service {p.args} did not become ready")
 
 
 def low_latency_ab(spec: str, scenario_toml: str, n: int, rounds: int, spin_us: int) -> dict:

@@ -130,3 +130,24 @@ class Peer:
         self._stop.set()
         self._t.join(2)
         self.conn.close()
+
+
+class ScriptedDecider:
+    """A stand-in for the RTA service as the bridge sees it (``rta_mavlink.decider.ServiceDecider``'s interface):
+    ``answer(asked, u_des)`` gives each decision (a ``FilterReply``) or raises ``NoDecision``."""
+
+    def __init__(self, answer, bound: float, alive: bool = True):
+        self.lower, self.upper = np.full(3, -bound), np.full(3, bound)
+        self.alive = alive
+        self.asked = 0
+        self._answer = answer
+
+    def publish_state(self, x) -> None:
+        pass
+
+    def decide(self, u_des, dt, wait):
+        self.asked += 1
+        return self._answer(self.asked, u_des)
+
+    def close(self) -> None:
+        pass

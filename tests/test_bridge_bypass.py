@@ -1,7 +1,7 @@
 """Review: paths by which a motion command reached the autopilot without the RTA's check, each proven on real
 pymavlink endpoints (free loopback UDP ports) and closed.
 
-The bridge runs in-process with :class:`PassingService` as its decider: a service that passes every desired
+The bridge runs in-process with :func:`PassingService` as its decider: a service that passes every desired
 command exactly as asked (status ok, not intervening, ``u == u_des``). That is the service under which the
 bridge forwards the most; so whatever reaches the autopilot here, with the service's blessing or around it,
 is what the bridge lets through. The other side of each promise (what must still pass) is tested beside it.
@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from mavlink_bridge_procs import Peer, free_udp_port
+from mavlink_bridge_procs import Peer, ScriptedDecider, free_udp_port
 from rta_mavlink import geometry
 from rta_mavlink import setpoints as S
 from rta_mavlink.bridge import Bridge, BridgeOptions
@@ -31,26 +31,14 @@ HOME = (473977420, 85455940, 488000)  # lat, lon [1e-7 deg], alt [mm] AMSL; loca
 M = mavlink
 
 
-class PassingService:
+def _pass_exactly(asked, u_des):
+    return FilterReply(seq=asked, u=np.asarray(u_des, np.float64).copy(), intervening=False, active=(), values={},
+                       status="ok", fallback=None, latency_us=1.0, raw={})
+
+
+def PassingService() -> ScriptedDecider:
     """A decider that passes every desired acceleration exactly (what a service does in the open)."""
-
-    lower = np.full(3, -5.0)
-    upper = np.full(3, 5.0)
-    alive = True
-
-    def __init__(self):
-        self.asked = 0
-
-    def publish_state(self, x) -> None:
-        pass
-
-    def decide(self, u_des, dt, wait):
-        self.asked += 1
-        return FilterReply(seq=self.asked, u=np.asarray(u_des, np.float64).copy(), intervening=False, active=(),
-                           values={}, status="ok", fallback=None, latency_us=1.0, raw={})
-
-    def close(self) -> None:
-        pass
+    return ScriptedDecider(_pass_exactly, bound=5.0)
 
 
 class Rig:

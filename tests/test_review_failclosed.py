@@ -1,6 +1,6 @@
 """Review: paths that failed open, each proven on real pymavlink endpoints (free loopback UDP ports) and fixed.
 
-The bridge runs in-process with :class:`SilentService` as its decider: a service that never answers (every
+The bridge runs in-process with :func:`SilentService` as its decider: a service that never answers (every
 decision is ``service_silent``, as a dead service's is). With it nothing the offboard side sends may reach the
 autopilot except the bridge's own hold; anything else that arrives there was forwarded unchecked.
 """
@@ -13,32 +13,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mavlink_bridge_procs import Peer, free_udp_port
+from mavlink_bridge_procs import Peer, ScriptedDecider, free_udp_port
 from rta_mavlink.bridge import Bridge, BridgeOptions
 from rta_mavlink.decider import NoDecision
 from rta_mavlink.mavlink_io import LinkSpec, mavlink
 from rta_mavlink import setpoints as S
 
 
-class SilentService:
+def _silent(asked, u_des):
+    raise NoDecision("service_silent", "the service is silent")
+
+
+def SilentService() -> ScriptedDecider:
     """A decider whose service never answers: what a dead or partitioned service looks like to the bridge."""
-
-    lower = np.full(3, -3.0)
-    upper = np.full(3, 3.0)
-    alive = False
-
-    def __init__(self):
-        self.asked = 0
-
-    def publish_state(self, x) -> None:
-        pass
-
-    def decide(self, u_des, dt, wait):
-        self.asked += 1
-        raise NoDecision("service_silent", "the service is silent")
-
-    def close(self) -> None:
-        pass
+    return ScriptedDecider(_silent, bound=3.0, alive=False)
 
 
 @pytest.fixture()
@@ -223,19 +211,17 @@ def test_a_live_setter_the_fmu_ignores_is_a_failure_not_a_rollout(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- the service's word
-class BackupService(SilentService):
+def _fallback_that_says_not_intervening(asked, u_des):
+    from rta_service.service.client import FilterReply
+
+    return FilterReply(seq=asked, u=np.asarray([-1.0, 0.0, 0.0]), intervening=False, active=(), values={},
+                       status="fail_safe", fallback="backup", latency_us=10.0, raw={})
+
+
+def BackupService() -> ScriptedDecider:
     """A service whose reply says `intervening: false` but is a fallback with another command (a foreign or
     buggy service; the library's own never says so): the bridge must send the command, not the original."""
-
-    alive = True
-
-    def decide(self, u_des, dt, wait):
-        from rta_service.service.client import FilterReply
-
-        self.asked += 1
-        u = np.asarray([-1.0, 0.0, 0.0])
-        return FilterReply(seq=self.asked, u=u, intervening=False, active=(), values={}, status="fail_safe",
-                           fallback="backup", latency_us=10.0, raw={})
+    return ScriptedDecider(_fallback_that_says_not_intervening, bound=3.0)
 
 
 def test_the_original_setpoint_goes_out_only_when_the_service_passed_exactly_it():
