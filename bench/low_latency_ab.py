@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -25,7 +24,7 @@ import time
 
 import numpy as np
 
-from service_latency import wait_ready as _wait_ready  # bench/, beside this script
+from service_latency import stop_all, wait_ready as _wait_ready  # bench/, beside this script
 
 _TICK = os.sysconf("SC_CLK_TCK")
 
@@ -131,13 +130,7 @@ def low_latency_ab(spec: str, scenario_toml: str, n: int, rounds: int, spin_us: 
         finally:
             for sess in sessions:
                 sess.close()
-            for p in procs.values():
-                p.send_signal(signal.SIGTERM)
-            for p in procs.values():
-                try:
-                    p.wait(30)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            stop_all(procs.values())
     med = {k: {m: round(float(np.median(v[m])), 3 if k.endswith("cpu") else 1) for m in spins} for k, v in res.items()}
     return {"spin_us": spin_us, "rounds": rounds, "requests_per_round": n, "rate_hz": 1000, "agent": agent,
             "load_average": os.getloadavg(), "cpu_count": os.cpu_count(),

@@ -81,6 +81,18 @@ def start(args: list[str]) -> subprocess.Popen:
     return p
 
 
+def stop_all(procs) -> None:
+    """SIGTERM every process, then wait for each (killed after 30 s)."""
+    procs = list(procs)
+    for p in procs:
+        p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 def wait_ready(p: subprocess.Popen, timeout=180.0):
     end = time.monotonic() + timeout
     for line in p.stdout:
@@ -281,13 +293,7 @@ def audit_ab_zenoh(c, spec: str, cfg_path: str, n: int, rounds: int, tmpdir: str
         if c is None:
             session_client.close()
     finally:
-        for p in procs.values():
-            p.send_signal(signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(procs.values())
     off, on = float(np.median(p50["off"])), float(np.median(p50["on"]))
     cpu = {m: cpu_s[m] / (rounds * n) * 1e6 for m in cpu_s}
     return {"rounds": rounds, "requests_per_round": n, "rate_hz": 1000,

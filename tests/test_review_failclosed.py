@@ -7,6 +7,7 @@ autopilot except the bridge's own hold; anything else that arrives there was for
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import jax.numpy as jnp
@@ -29,15 +30,16 @@ def SilentService() -> ScriptedDecider:
     return ScriptedDecider(_silent, bound=3.0, alive=False)
 
 
-@pytest.fixture()
-def rig():
-    """offboard Peer (245) -> in-process bridge -> autopilot Peer (system 1, a point-mass vehicle)."""
+@contextlib.contextmanager
+def bridged(decider):
+    """offboard Peer (245) -> in-process bridge deciding with ``decider`` -> autopilot Peer (system 1, a point
+    mass); yields (offboard, autopilot, bridge) once the vehicle's heartbeat came through the bridge."""
     p_off, p_ap = free_udp_port(), free_udp_port()
     autopilot = Peer(f"udpout:127.0.0.1:{p_ap}", 1, 1, vehicle=True, x0=(-10.0, 10.0, -5.0, 0.0, 0.0, 0.0))
     offboard = Peer(f"udpin:127.0.0.1:{p_off}", 245, 190)
     opts = BridgeOptions(offboard=LinkSpec("offboard", f"udpout:127.0.0.1:{p_off}"),
                          autopilot=LinkSpec("autopilot", f"udpin:127.0.0.1:{p_ap}"), agent="uav1")
-    br = Bridge(opts, decider=SilentService()).start()
+    br = Bridge(opts, decider=decider).start()
     try:
         offboard.wait_for(lambda m: m.get_type() == "HEARTBEAT")  # the vehicle's, through the bridge
         yield offboard, autopilot, br
@@ -45,6 +47,12 @@ def rig():
         br.stop()
         offboard.close()
         autopilot.close()
+
+
+@pytest.fixture()
+def rig():
+    with bridged(SilentService()) as r:
+        yield r
 
 
 def _not_holds(msgs):
@@ -229,14 +237,7 @@ def test_the_original_setpoint_goes_out_only_when_the_service_passed_exactly_it(
     from rta_service.filters.fail_safe import INTERVENTION_EPS
 
     assert PASS_TOLERANCE == INTERVENTION_EPS
-    p_off, p_ap = free_udp_port(), free_udp_port()
-    autopilot = Peer(f"udpout:127.0.0.1:{p_ap}", 1, 1, vehicle=True, x0=(-10.0, 10.0, -5.0, 0.0, 0.0, 0.0))
-    offboard = Peer(f"udpin:127.0.0.1:{p_off}", 245, 190)
-    opts = BridgeOptions(offboard=LinkSpec("offboard", f"udpout:127.0.0.1:{p_off}"),
-                         autopilot=LinkSpec("autopilot", f"udpin:127.0.0.1:{p_ap}"), agent="uav1")
-    br = Bridge(opts, decider=BackupService()).start()
-    try:
-        offboard.wait_for(lambda m: m.get_type() == "HEARTBEAT")
+    with bridged(BackupService()) as (offboard, autopilot, br):
         time.sleep(0.2)
         since = time.monotonic()
         for _ in range(5):  # a velocity setpoint: 4 m/s north
@@ -248,7 +249,3 @@ def test_the_original_setpoint_goes_out_only_when_the_service_passed_exactly_it(
         assert out, "nothing reached the autopilot"
         assert all(m.vx != 4.0 for m in out), "the original setpoint went out although the service fell back"
         assert br.counters.passed == 0 and br.counters.replaced >= 5
-    finally:
-        br.stop()
-        offboard.close()
-        autopilot.close()

@@ -61,6 +61,7 @@ class OffboardScript:
         self.statustexts: list[tuple[float, int, str]] = []
         self.received: list = []  # every message, in order
         self.acks: list = []
+        self.heard_heartbeat = False  # the target system's HEARTBEAT has come
         self._stop = threading.Event()
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._beater = threading.Thread(target=self._beat, daemon=True)
@@ -86,6 +87,8 @@ class OffboardScript:
                     self.statustexts.append((now, m.severity, m.text))
                 elif kind == "COMMAND_ACK":
                     self.acks.append(m)
+                elif kind == "HEARTBEAT" and m.get_srcSystem() == self.target[0]:
+                    self.heard_heartbeat = True
                 self._cv.notify_all()
 
     def _beat(self):
@@ -99,14 +102,11 @@ class OffboardScript:
         station does, commands wait for the heartbeat (a bridge refuses mode changes until it has seen it)."""
         end = time.monotonic() + timeout
         with self._cv:
-            while self.x is None or not self._heard_heartbeat():
+            while self.x is None or not self.heard_heartbeat:
                 if not self._cv.wait(max(0.0, end - time.monotonic())) and time.monotonic() >= end:
                     what = "LOCAL_POSITION_NED" if self.x is None else f"HEARTBEAT of system {self.target[0]}"
                     raise TimeoutError(f"no {what} within {timeout} s")
             return self.x.copy()
-
-    def _heard_heartbeat(self) -> bool:
-        return any(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == self.target[0] for m in self.received)
 
     def command(self, command: int, *params: float, timeout: float = 3.0) -> int:
         """A COMMAND_LONG and its COMMAND_ACK result (raises TimeoutError)."""
