@@ -86,14 +86,15 @@ class Autopilot:
         self.conn.close()
 
 
-def run_round(filtered: bool, endpoint: str | None, count: int, rate: float, first_id: int, spin_s: float = 0.0) -> dict:
+def run_round(filtered: bool, endpoint: str | None, count: int, rate: float, first_id: int, spin_s: float = 0.0,
+              make_decider=ServiceDecider) -> dict:
     p_off, p_ap = free_udp_port(), free_udp_port()
     autopilot = Autopilot(p_ap)
     sender = mavutil.mavlink_connection(f"udpin:127.0.0.1:{p_off}", source_system=245, source_component=190)
     opts = BridgeOptions(offboard=LinkSpec("offboard", f"udpout:127.0.0.1:{p_off}"),
                          autopilot=LinkSpec("autopilot", f"udpin:127.0.0.1:{p_ap}"), agent="uav1",
                          connect=(endpoint,) if endpoint else (), filter_setpoints=filtered, rate=rate)
-    decider = ServiceDecider("uav1", [endpoint], spin_s=spin_s) if filtered else None
+    decider = make_decider("uav1", [endpoint], spin_s=spin_s) if filtered else None
     bridge = Bridge(opts, decider).start()
     sent: dict[int, float] = {}
     try:
@@ -122,7 +123,8 @@ def run_round(filtered: bool, endpoint: str | None, count: int, rate: float, fir
     return {"lat_ms": lat, "lost": len(sent) - len(lat), "internal_ms": internal,
             "service_ms": np.array(bridge.counters.service_us) / 1e3,
             "round_trip_ms": np.array(decider.round_trip_us if decider else []) / 1e3,
-            "interventions": bridge.counters.interventions, "holds": bridge.counters.holds}
+            "interventions": bridge.counters.interventions, "holds": bridge.counters.holds, "decider": decider,
+            "bridge": bridge}
 
 
 def stats(a: np.ndarray) -> dict:
