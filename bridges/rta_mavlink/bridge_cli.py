@@ -24,21 +24,24 @@ import threading
 import time
 from dataclasses import dataclass
 
-from rta_service import flags
-from rta_service.service.config import ConfigError
-
-from rta_mavlink.bridge import BridgeOptions
 from rta_mavlink.mavlink_io import LinkSpec
 
+# Building the parser (``--help``, a bad flag) imports nothing of ``rta_service``, whose ``__init__``
+# imports JAX (about 2 s): the flags' checks, ``ConfigError`` and ``BridgeOptions`` (whose decider
+# imports the service's client) are imported where the parsed flags are read. Bridging still
+# imports JAX, through the client (rta_service's package ``__init__``).
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 PROG = "rta-mavlink-bridge"
+# --lease-ms as rta_service.flags.add_lease shows it (LEASE_MS_RANGE, DEFAULT_LEASE_MS of rta_service.service.config;
+# tests/test_bridge_cli_light.py checks both flags read as flags.py defines them)
+_LEASE_MS_TEXT = "100 to 600000; default 1000"
 
 
 @dataclass(frozen=True)
 class RunOptions:
     """What one run does: bridge (``write_service_config`` None) or write the fence's service config."""
 
-    bridge: BridgeOptions
+    bridge: "BridgeOptions"  # noqa: F821 - rta_mavlink.bridge.BridgeOptions (imported where it is built)
     service_config: str | None = None  # the service's TOML: its [scenario] options (k_v, fence, ...)
     fence: str = "config"  # "config", or "vehicle": download it and refuse to bridge if it differs
     write_service_config: str | None = None  # download the fence, write this service config, exit
@@ -48,6 +51,8 @@ class RunOptions:
 
 
 def _positive(flag: str, value: float | None, default: float) -> float:
+    from rta_service.service.config import ConfigError
+
     if value is None:
         return default
     if not (value > 0 and value != float("inf")):
@@ -61,6 +66,7 @@ def scenario_options(path: str | None) -> dict:
     if path is None:
         return {}
     from rta_service.service import config as C
+    from rta_service.service.config import ConfigError
 
     cfg = C.load(path)
     if cfg.scenario not in (None, "multirotor", "rta_service.zoo.multirotor:make"):
@@ -71,6 +77,11 @@ def scenario_options(path: str | None) -> dict:
 
 def options_from_args(args: argparse.Namespace) -> RunOptions:
     """The options the flags give (raises ConfigError naming the flag)."""
+    from rta_service import flags
+    from rta_service.service.config import ConfigError
+
+    from rta_mavlink.bridge import BridgeOptions
+
     if not args.autopilot:
         raise ConfigError("--autopilot", "give the autopilot's endpoint, e.g. udpin:127.0.0.1:14540")
     if not args.offboard and not args.write_service_config:
@@ -117,12 +128,15 @@ def add_flags(p: argparse.ArgumentParser) -> None:
                    help="download the vehicle's fence and home, write a service config for them, and exit")
     p.add_argument("--n-vehicles", dest="n_vehicles", type=int, default=1,
                    help="vehicles in the scenario of a written config (default 1)")
-    flags.add_service_name(p)
+    p.add_argument("--service-name", dest="service_name", default=None, metavar="NAME",
+                   help="service name, the <svc> in rta/<svc>/... (default rta)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help=f"the service's Zenoh endpoint (default {DEFAULT_CONNECT}; repeatable or comma-separated)")
     p.add_argument("--zenoh-mode", dest="zenoh_mode", choices=("peer", "client"),
                    help="Zenoh mode (default peer; client: --connect is a router)")
-    flags.add_lease(p)
+    p.add_argument("--lease-ms", dest="lease_ms", metavar="MS",
+                   help=f"Zenoh link lease this process announces, in ms ({_LEASE_MS_TEXT}): "
+                        "a peer drops it after this long without hearing from it (stopped, hung, cut off)")
     p.add_argument("--zenoh-config", dest="zenoh_config", metavar="FILE",
                    help="a Zenoh json5 config file as the base of the bridge's session (user/password, TLS; docs/deploy.md)")
     for side in ("offboard", "autopilot"):
@@ -162,6 +176,8 @@ def main(run: RunOptions, stop: threading.Event | None = None) -> int:
     """Bridge until ``stop`` (default: SIGINT/SIGTERM) or ``duration``; or write the fence's config."""
     logging.basicConfig(level=getattr(logging, run.log_level.upper(), logging.WARNING), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from rta_service.service.config import ConfigError
+
     from rta_mavlink import fence_download, geometry
     from rta_mavlink.bridge import Bridge
     from rta_mavlink.decider import ServiceDecider, ServiceMismatch
