@@ -359,8 +359,35 @@ class FilterRequest:
     strict_json: bool = False  # reply in strict JSON (non-finite numbers as null, listed in "nonfinite")
 
 
+_FLOATS_ONLY = frozenset((float,))  # exact: an int entry (maybe beyond float64) takes the full checks
+
+
+def _plain_filter_request(obj: Any, state_dim: int, control_dim: int) -> FilterRequest | None:
+    """The usual request (version 1; an int ``seq`` in range; float ``t`` and ``dt``; ``x`` and
+    ``u_des`` lists of floats of the right lengths, every number finite, ``|t| <= T_ABS_MAX``,
+    ``dt > 0``; ``strict_json`` absent or a bool) in a few C-level passes; None for anything
+    else, which :func:`parse_filter_request`'s field checks then refuse with its code (or accept:
+    an int entry, a sum that overflows). It accepts only what those checks accept."""
+    if type(obj) is not dict:
+        return None
+    get = obj.get
+    v, seq, t, x, u, dt, strict = get("v"), get("seq"), get("t"), get("x"), get("u_des"), get("dt"), get("strict_json", False)
+    if not (type(v) is int and v == PROTOCOL_VERSION and type(seq) is int and 0 <= seq <= SEQ_MAX
+            and type(t) is float and type(dt) is float and type(strict) is bool
+            and type(x) is list and len(x) == state_dim and type(u) is list and len(u) == control_dim
+            and _FLOATS_ONLY.issuperset(map(type, x)) and _FLOATS_ONLY.issuperset(map(type, u))):
+        return None
+    # a NaN or inf anywhere makes its sum non-finite (and so does an overflow: the full checks then decide)
+    if not (math.isfinite(t + dt + sum(x) + sum(u)) and abs(t) <= T_ABS_MAX and dt > 0.0):
+        return None
+    return FilterRequest(seq, t, np.fromiter(x, np.float64, state_dim), np.fromiter(u, np.float64, control_dim), dt, strict)
+
+
 def parse_filter_request(obj: Any, state_dim: int, control_dim: int) -> FilterRequest:
     """Validate a decoded filter request (``{"v","seq","t","x","u_des","dt"}``, ``"strict_json"`` optional)."""
+    plain = _plain_filter_request(obj, state_dim, control_dim)
+    if plain is not None:
+        return plain
     check_version(obj)
     seq = get_seq(obj)
     t = get_time(obj)
