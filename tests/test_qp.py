@@ -17,155 +17,46 @@ quadprog = pytest.importorskip("quadprog")
 from rta_service import status as st
 from rta_service.qp import OSQPSolver, QPSolution, solve_qp, solve_qp_jax, verify
 
-ALL_SHAPES = [(1, 0), (1, 3), (2, 0), (2, 5), (3, 6), (3, 10), (3, 16), (4, 8), (5, 12),
-              (5, 30), (6, 20), (7, 4), (8, 15), (8, 30), (3, 1), (4, 25), (6, 2), (2, 30),
-              (7, 18), (1, 12)]
+from qp_problems import ALL_SHAPES, close, feasible_batch, infeasible_batch, kkt_optimal, quadprog_solve, reference
+
 PER_SHAPE = 55  # 20 shapes x 55 = 1100 problems of each kind
 # Each (nz, p) is one XLA compile of the vmapped solver (1-3 s on two cores; the 55 problems take
 # 0.1 s): the CI profile solves the problems of 8 of the shapes, the edge ones (no rows, one row,
 # one variable, fewer rows than variables, the most rows and variables), exactly the problems
 # RTA_LONG=1 solves for them (all 20 shapes are drawn, in order, from the one seeded generator).
-# Not more problems per shape instead: OSQP stops at its iteration cap (SOLVER_FAILED, which a
-# filter treats as a failure) on about 0.3-1.3 % of these random problems with 15-30 rows.
+# The feasible problems go through the "osqp" backend as the filters call it (solve_qp): OSQP alone
+# (OSQPSolver) stops at its iteration cap on about 0.3-1.3 % of these problems with 15-30 rows, which
+# the backend solves again exactly (tests/test_qp_retry.py keeps such problems); the infeasible ones
+# through OSQPSolver, OSQP's own certificates (the backend re-decides them exactly: a compile per shape).
 CI_SHAPES = [(1, 0), (3, 1), (1, 12), (2, 5), (7, 4), (3, 16), (6, 20), (8, 30)]
 SHAPES = ALL_SHAPES if os.environ.get("RTA_LONG") == "1" else CI_SHAPES
 
-
-def _feasible_batch(rng, nz, p, n):
-    """Random feasible problems: rows built around a feasible point z0, with
-    disabled rows, infinite bounds, duplicate / scaled-duplicate rows and many
-    rows tight at z0 (degenerate)."""
-    P = rng.uniform(0.1, 10.0, (n, nz))
-    q = rng.normal(0, 3.0, (n, nz))
-    A = rng.normal(size=(n, p, nz))
-    z0 = rng.normal(0, 1.0, (n, nz))
-    lb = z0 - rng.uniform(0.05, 2.0, (n, nz))
-    ub = z0 + rng.uniform(0.05, 2.0, (n, nz))
-    lb[rng.random((n, nz)) < 0.3] = -np.inf
-    ub[rng.random((n, nz)) < 0.3] = np.inf
-    slack = rng.exponential(0.5, (n, p)) * (rng.random((n, p)) > 0.2)  # 20% tight at z0
-    b = np.einsum("kij,kj->ki", A, z0) - slack
-    if p >= 2:
-        for k in range(n):
-            if rng.random() < 0.4:  # duplicate row, or positively scaled copy
-                i, j = rng.choice(p, 2, replace=False)
-                c = rng.choice([1.0, rng.uniform(0.1, 5.0)])
-                A[k, j] = c * A[k, i]
-                b[k, j] = c * b[k, i]
-    b[rng.random((n, p)) < 0.1] = -np.inf
-    return P, q, A, b, lb, ub
-
-
-def _infeasible_batch(rng, nz, p, n):
-    """Random infeasible problems (certificate built in): lb > ub, a row
-    contradicting the box, a row pair a·z >= c, -a·z >= -c + δ, or a Farkas
-    combination -(Σλ_i a_i)·z >= -Σλ_i b_i + δ; δ in [1e-3, 1]."""
-    P, q, A, b, lb, ub = _feasible_batch(rng, nz, max(p, 1), n)
-    p = A.shape[1]
-    for k in range(n):
-        kind = rng.integers(4) if p >= 2 else rng.integers(2)
-        delta = 10 ** rng.uniform(-3, 0)
-        if kind == 0:
-            j = rng.integers(nz)
-            lb[k, j], ub[k, j] = (ub[k, j] if np.isfinite(ub[k, j]) else 1.0) + delta, lb[k, j] if np.isfinite(lb[k, j]) else 1.0
-            if not lb[k, j] > ub[k, j]:
-                lb[k, j] = ub[k, j] + delta
-        elif kind == 1:
-            lo = np.where(np.isfinite(lb[k]), lb[k], -3.0)
-            hi = np.where(np.isfinite(ub[k]), ub[k], 3.0)
-            lb[k], ub[k] = lo, hi
-            a = A[k, 0]
-            b[k, 0] = np.sum(np.maximum(a * lo, a * hi)) + delta
-        elif kind == 2:
-            i, j = rng.choice(p, 2, replace=False)
-            b[k, i] = A[k, i] @ rng.normal(size=nz)
-            A[k, j] = -A[k, i]
-            b[k, j] = -b[k, i] + delta
-        else:
-            kk = min(p - 1, rng.integers(1, nz + 2))
-            idx = rng.choice(p, kk + 1, replace=False)
-            lam = rng.uniform(0.2, 2.0, kk)
-            b[k, idx[:kk]] = np.where(np.isfinite(b[k, idx[:kk]]), b[k, idx[:kk]], 0.0)
-            A[k, idx[kk]] = -(lam @ A[k, idx[:kk]])
-            b[k, idx[kk]] = -(lam @ b[k, idx[:kk]]) + delta
-    return P, q, A, b, lb, ub
-
-
-def _quadprog(P, q, A, b, lb, ub):
-    nz = q.shape[0]
-    rows = [A[np.isfinite(b)]]
-    rhs = [b[np.isfinite(b)]]
-    fl, fu = np.isfinite(lb), np.isfinite(ub)
-    rows += [np.eye(nz)[fl], -np.eye(nz)[fu]]
-    rhs += [lb[fl], -ub[fu]]
-    C = np.concatenate(rows, axis=0)
-    d = np.concatenate(rhs)
-    # quadprog can stumble on exactly duplicated rows: give it each half-space once
-    nrm = np.linalg.norm(C, axis=1, keepdims=True)
-    key = np.round(np.concatenate([C / nrm, d[:, None] / nrm], axis=1), 12)
-    _, keep = np.unique(key, axis=0, return_index=True)
-    C, d = C[np.sort(keep)], d[np.sort(keep)]
-    if C.shape[0] == 0:
-        return -q / P
-    return quadprog.solve_qp(np.diag(P), -q, C.T.copy(), d, 0)[0]
-
-
-def _kkt_optimal(z, P, q, A, b, lb, ub, tol=1e-6):
-    """Independent optimality certificate (for the rare degenerate problems
-    quadprog refuses): z feasible and P z + q = Σ λ_i c_i over the constraints
-    tight at z with λ >= 0 (non-negative least squares), which for a convex QP
-    is sufficient."""
-    from scipy.optimize import nnls
-
-    nz = q.shape[0]
-    C = np.concatenate([A[np.isfinite(b)], np.eye(nz)[np.isfinite(lb)], -np.eye(nz)[np.isfinite(ub)]])
-    d = np.concatenate([b[np.isfinite(b)], lb[np.isfinite(lb)], -ub[np.isfinite(ub)]])
-    tight = np.abs(C @ z - d) <= 1e-8 * (1 + np.abs(d) + np.abs(C) @ np.abs(z))
-    g = P * z + q
-    if not tight.any():
-        return np.linalg.norm(g) <= tol
-    _, res = nnls(C[tight].T, g)
-    return bool(verify(z, A, b, lb, ub)) and res <= tol * (1 + np.linalg.norm(g))
-
-
-def _reference(prob):
-    try:
-        return _quadprog(*prob)
-    except ValueError:  # degenerate problem quadprog cannot handle
-        return None
-
-
 _vsolve = jax.jit(jax.vmap(solve_qp_jax))
-
-
-def _close(z, zr):
-    return np.all(np.abs(z - zr) <= 1e-6 * (1.0 + np.abs(zr)))
 
 
 def test_jax_and_osqp_match_quadprog_on_feasible_problems():
     rng = np.random.default_rng(12345)
     n_checked = n_kkt = 0
     for nz, p in ALL_SHAPES:
-        data = _feasible_batch(rng, nz, p, PER_SHAPE)
+        data = feasible_batch(rng, nz, p, PER_SHAPE)
         if (nz, p) not in SHAPES:
             continue
         sol = _vsolve(*data)
         z, status = np.asarray(sol.z), np.asarray(sol.status)
-        osqp = OSQPSolver(nz, p)
         for k in range(PER_SHAPE):
             prob = [x[k] for x in data]
-            zr = _reference(prob)
+            zr = reference(prob)
             assert status[k] == st.OK, (nz, p, k, status[k])
             assert verify(z[k], prob[2], prob[3], prob[4], prob[5])
-            so = osqp.solve(*prob)
+            so = solve_qp(*prob, backend="osqp")
             assert so.status == st.OK, (nz, p, k, so.status)
             assert verify(so.z, prob[2], prob[3], prob[4], prob[5])
             if zr is None:
                 n_kkt += 1
-                assert _kkt_optimal(z[k], *prob), (nz, p, k)
+                assert kkt_optimal(z[k], *prob), (nz, p, k)
                 zr = z[k]
-            assert _close(z[k], zr), (nz, p, k, z[k], zr)
-            assert _close(so.z, zr), (nz, p, k, so.z, zr)
+            assert close(z[k], zr), (nz, p, k, z[k], zr)
+            assert close(so.z, zr), (nz, p, k, so.z, zr)
             n_checked += 1
     assert n_checked == len(SHAPES) * PER_SHAPE
     assert n_kkt <= 10  # quadprog itself is the reference for all but a few
@@ -175,7 +66,7 @@ def test_infeasible_problems_are_always_detected():
     rng = np.random.default_rng(54321)
     n_checked = 0
     for nz, p in ALL_SHAPES:
-        data = _infeasible_batch(rng, nz, p, PER_SHAPE)
+        data = infeasible_batch(rng, nz, p, PER_SHAPE)
         if (nz, p) not in SHAPES:
             continue
         p = data[2].shape[1]
@@ -185,7 +76,7 @@ def test_infeasible_problems_are_always_detected():
         for k in range(PER_SHAPE):
             prob = [x[k] for x in data]
             with pytest.raises(ValueError):
-                _quadprog(*prob)  # the reference agrees there is no solution
+                quadprog_solve(*prob)  # the reference agrees there is no solution
             so = osqp.solve(*prob)
             assert so.status == st.INFEASIBLE, (nz, p, k, so.status)
             n_checked += 1
@@ -210,7 +101,7 @@ def test_small_problem_fields():
     assert sol.status.dtype == jnp.int32 and int(sol.status) == st.OK
     assert sol.active.shape == (4,) and sol.active.dtype == jnp.bool_
     assert sol.iterations.dtype == jnp.int32 and int(sol.iterations) >= 1
-    zr = _quadprog(*prob)
+    zr = quadprog_solve(*prob)
     np.testing.assert_allclose(np.asarray(sol.z), zr, atol=1e-9)
     res = prob[2] @ zr - prob[3]
     np.testing.assert_array_equal(np.asarray(sol.active), np.abs(res) < 1e-7)
@@ -324,7 +215,7 @@ def test_jit_vmap_scan():
 
 def test_osqp_inside_jit_and_vmap():
     prob = _small()
-    ref = _quadprog(*prob)
+    ref = quadprog_solve(*prob)
     f = jax.jit(lambda *a: solve_qp(*a, backend="osqp"))
     sol = f(*prob)
     assert int(sol.status) == st.OK
@@ -338,13 +229,13 @@ def test_osqp_inside_jit_and_vmap():
 def test_osqp_warm_start_reuses_setup_and_is_quiet(capfd):
     rng = np.random.default_rng(7)
     nz, p = 3, 10
-    data = _feasible_batch(rng, nz, p, 20)
+    data = feasible_batch(rng, nz, p, 20)
     s = OSQPSolver(nz, p)
     for k in range(20):
         prob = [x[k] for x in data]
         out = s.solve(*prob)
         assert out.status == st.OK
-        np.testing.assert_allclose(out.z, _quadprog(*prob), atol=1e-6)
+        np.testing.assert_allclose(out.z, quadprog_solve(*prob), atol=1e-6)
         if k == 0:
             first = s._solver
     assert s._solver is first  # one setup, numeric updates afterwards

@@ -1,4 +1,19 @@
-"""``solve_qp``: one entry point over the backends."""
+"""``solve_qp``: one entry point over the backends.
+
+The ``"osqp"`` backend is OSQP followed, where its answer is not final, by one
+exact solve with the dual active-set solver (:func:`solve_qp_jax`, whose answer
+is verified by :func:`~rta_service.qp.verify.verify` before its status may be
+``ok``). Not final: ``solver_failed`` (the iteration cap, an inaccurate solve),
+``verify_failed`` (it said solved, a row or bound is violated) and
+``infeasible`` (OSQP's certificate is an approximate one, to ``eps_prim_inf =
+1e-4``: on slowly converging feasible problems it is sometimes wrong). Why:
+ADMM converges linearly, slowly where the answer is a vertex of nearly parallel
+rows (an ill-conditioned active set, e.g. barrier rows of neighbouring
+trajectory points); at the 1e-9 tolerances the verification needs, it stops at
+its cap on about 0.4 % of random feasible QPs with 15-30 rows, whatever the
+scaling, rho adaptation or warm start (docs/safety.md, "The QP solvers"). A
+non-finite problem is not solved again: that answer is final.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +24,9 @@ import numpy as np
 import rta_service._x64  # noqa: F401
 import jax
 import jax.numpy as jnp
+from jax import lax
 
+from rta_service import status as st
 from rta_service.qp.jax_backend import solve_qp_jax
 from rta_service.qp.osqp_backend import OSQPSolver
 from rta_service.qp.types import QPSolution
@@ -35,14 +52,45 @@ def _solve_osqp_host(P, q, A, b, lb, ub, **kw) -> QPSolution:
     return _osqp_solver(nz, p, kw).solve(P, q, A, b, lb, ub)
 
 
+def osqp_not_final(status):
+    """Whether an OSQP status asks for the exact second solve (numpy or jax)."""
+    return (status == st.SOLVER_FAILED) | (status == st.VERIFY_FAILED) | (status == st.INFEASIBLE)
+
+
+def exact_iteration_cap(nz: int, p: int) -> int:
+    """The active-set solver's cap in the second solve: a few changes per half-space (it needed at most 23
+    on the problems OSQP failed on in tests/test_qp_retry.py; the cap only bounds a pathological cycle)."""
+    return 10 + 3 * (p + 2 * nz)
+
+
+def _exact(P, q, A, b, lb, ub, iterations) -> QPSolution:
+    nz, p = q.shape[-1], A.shape[-2]
+    ex = solve_qp_jax(P, q, A, b, lb, ub, max_iter=exact_iteration_cap(nz, p), check=True)
+    return ex._replace(iterations=(ex.iterations + iterations).astype(jnp.int32))
+
+
+def _exact_where_not_final(sol: QPSolution, *args) -> QPSolution:
+    """In a trace: ``sol``, or the exact solve where OSQP's answer is not final. A ``while_loop`` of at most one
+    pass rather than ``lax.cond``: under ``vmap`` a cond computes both branches for every member, the loop
+    runs its body only when some member's answer is not final (and keeps the others' answers)."""
+
+    def body(carry):
+        _, s = carry
+        return jnp.bool_(False), _exact(*args, s.iterations)
+
+    return lax.while_loop(lambda carry: carry[0], body, (osqp_not_final(sol.status), sol))[1]
+
+
 def solve_qp(P, q, A, b, lb, ub, backend: str = "jax", **kw) -> QPSolution:
     """Solve the QP with ``backend`` ("jax" or "osqp").
 
     ``"jax"``: :func:`solve_qp_jax` (kw: ``max_iter``, ``tol``).
-    ``"osqp"``: a cached warm-started :class:`OSQPSolver` (kw: its settings).
-    Called with numpy inputs outside a trace it returns numpy fields; called
-    with traced inputs (inside ``jax.jit``/``vmap``/``scan``) it goes through
-    ``jax.pure_callback`` (sequential under vmap, no gradients).
+    ``"osqp"``: a cached warm-started :class:`OSQPSolver` (kw: its settings), then the exact active-set
+    solve where OSQP's answer is not final (module docstring; ``iterations`` counts both solvers').
+    Called with numpy inputs outside a trace it returns numpy fields (the exact solver compiles for a
+    shape the first time it is needed there); called with traced inputs (inside
+    ``jax.jit``/``vmap``/``scan``) OSQP runs through ``jax.pure_callback`` (sequential under vmap, no
+    gradients) and the exact solve is part of the compiled program.
     """
     if backend == "jax":
         return solve_qp_jax(P, q, A, b, lb, ub, **kw)
@@ -53,7 +101,13 @@ def solve_qp(P, q, A, b, lb, ub, backend: str = "jax", **kw) -> QPSolution:
         raise TypeError(f"unexpected OSQP settings: {sorted(bad)}")
     args = (P, q, A, b, lb, ub)
     if not any(isinstance(a, jax.core.Tracer) for a in args):
-        return _solve_osqp_host(*(np.asarray(a, np.float64) for a in args), **kw)
+        args = tuple(np.asarray(a, np.float64) for a in args)
+        sol = _solve_osqp_host(*args, **kw)
+        if not osqp_not_final(int(sol.status)):
+            return sol
+        ex = _exact(*args, sol.iterations)
+        return QPSolution(z=np.asarray(ex.z, np.float64), status=np.int32(ex.status),
+                          active=np.asarray(ex.active, bool), iterations=np.int32(ex.iterations))
 
     nz = jnp.shape(q)[-1]
     p = jnp.shape(A)[-2]
@@ -72,4 +126,5 @@ def solve_qp(P, q, A, b, lb, ub, backend: str = "jax", **kw) -> QPSolution:
         )
 
     args = tuple(jnp.asarray(a, jnp.float64) for a in args)
-    return jax.pure_callback(cb, shapes, *args, vmap_method="sequential")
+    sol = jax.pure_callback(cb, shapes, *args, vmap_method="sequential")
+    return _exact_where_not_final(sol, *args)
