@@ -12,11 +12,13 @@ cleanly. The key's range is checked at start-up like every other key.
 from __future__ import annotations
 
 import glob
+import logging
 import threading
 import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from rta_service import flags
 from rta_service.service import config as C
@@ -24,6 +26,7 @@ from rta_service.service import protocol as P
 from rta_service.service.client import RTAClient, RTARequestError
 from rta_service.service.demo import make_scenario
 from rta_service.service.server import RTAServer
+from rta_service.service.spin_wait import serve_hot
 from service_procs import DEMO, READY_TIMEOUT, Proc, ep, free_port
 
 SPIN_US = 100_000  # the longest window allowed: long enough to see the busy-poll on a loaded machine
@@ -211,3 +214,91 @@ def test_the_spin_us_flag_overrides_the_file(tmp_path):
     assert build_config(parse(["serve", "--scenario", DEMO])).spin_us == 0
     with pytest.raises(C.ConfigError, match="--spin-us"):
         build_config(parse(["serve", "--scenario", DEMO, "--spin-us", "1e3"]))
+
+
+HOT_KEY = "rta/spintest/agent1/filter"
+
+
+def _answer(query):
+    query.reply(query.key_expr, b"decided")
+
+
+def _hot_thread(queryable, handle, spin_s: float) -> threading.Thread:
+    """``serve_hot`` on a thread, after one query answered through it (it is serving, then spins or blocks)."""
+    t = threading.Thread(target=serve_hot, args=(queryable, handle, spin_s), daemon=True)
+    t.start()
+    return t
+
+
+def _ask(session) -> list:
+    return [bytes(r.ok.payload.to_bytes()) for r in session.get(HOT_KEY, timeout=2.0) if r.ok is not None]
+
+
+class _BreaksAfterOneQuery:
+    """A real FIFO queryable whose receiving fails (not by a close) once ``broken`` is set: the error
+    a closed channel is not, injected between the real channel and the thread."""
+
+    def __init__(self, queryable):
+        # the queryable kept: dropping it would undeclare it (its channel closes)
+        self.queryable, self.handler, self._channel, self.broken = queryable, self, queryable.handler, False
+
+    def try_recv(self):
+        if self.broken:
+            raise RuntimeError("the receive broke")
+        return self._channel.try_recv()
+
+    def recv(self):
+        if self.broken:
+            raise RuntimeError("the receive broke")
+        return self._channel.recv()
+
+
+@pytest.mark.parametrize("close,spin_s", [("undeclare", 30.0), ("session", 30.0), ("undeclare", 0.0)],
+                         ids=["undeclared-while-spinning", "session-closed-while-spinning", "undeclared-while-blocked"])
+def test_the_hot_thread_ends_quietly_when_its_channel_closes(close, spin_s, monkeypatch, caplog):
+    """Defect: a ``try_recv`` on a channel closed during the spin (the service stopping) raised out of
+    the thread, a traceback at every shutdown of a service with spin_us; only the blocking ``recv``
+    returned quietly. Now a closed channel ends the thread quietly wherever it is."""
+    ended_badly = []
+    monkeypatch.setattr(threading, "excepthook", ended_badly.append)
+    caplog.set_level(logging.ERROR, logger="rta_service.service")
+    session = zenoh.open(C.zenoh_config(C.ZenohSettings(listen=[ep(free_port())])))
+    try:
+        queryable = session.declare_queryable(HOT_KEY, zenoh.handlers.FifoChannel(8))
+        t = _hot_thread(queryable, _answer, spin_s)
+        assert _ask(session) == [b"decided"]
+        time.sleep(0.05)  # now in the 30 s spin after the query (or blocked in recv with spin_s = 0)
+        assert t.is_alive()
+        if close == "undeclare":
+            queryable.undeclare()
+        else:
+            session.close()
+        t.join(5.0)
+        assert not t.is_alive()
+    finally:
+        session.close()
+    assert ended_badly == [] and caplog.records == []
+
+
+def test_a_receive_error_that_is_not_the_close_is_logged(monkeypatch, caplog):
+    ended_badly = []
+    monkeypatch.setattr(threading, "excepthook", ended_badly.append)
+    caplog.set_level(logging.ERROR, logger="rta_service.service")
+    session = zenoh.open(C.zenoh_config(C.ZenohSettings(listen=[ep(free_port())])))
+    try:
+        queryable = _BreaksAfterOneQuery(session.declare_queryable(HOT_KEY, zenoh.handlers.FifoChannel(8)))
+
+        def answer_then_break(query):
+            _answer(query)
+            queryable.broken = True
+
+        t = _hot_thread(queryable, answer_then_break, 30.0)
+        assert _ask(session) == [b"decided"]
+        t.join(5.0)
+        assert not t.is_alive()
+    finally:
+        session.close()
+    assert ended_badly == []
+    (record,) = caplog.records
+    assert record.levelno == logging.ERROR and "receiving a query failed" in record.getMessage()
+    assert isinstance(record.exc_info[1], RuntimeError) and "the receive broke" in str(record.exc_info[1])

@@ -24,27 +24,42 @@ from typing import Any, Callable
 
 log = logging.getLogger("rta_service.service")
 
+# What zenoh-python 1.x's channel handler raises (a ``zenoh.ZError``) from ``try_recv`` and ``recv`` once
+# its channel is closed and drained: its queryable undeclared, or its session closed (the channel
+# library's "disconnected" error; tests/test_low_latency.py pins it to the installed zenoh)
+CLOSED_MESSAGE = "channel is empty and closed"
+
+
+def channel_closed(exc: BaseException) -> bool:
+    """Whether a receive error says the channel is closed: the one way the thread is meant to end."""
+    return str(exc) == CLOSED_MESSAGE
+
 
 def serve_hot(queryable: Any, handle: Callable[[Any], None], spin_s: float) -> None:
     """Hand every query of ``queryable`` (a FIFO-channel one) to ``handle``, in arrival order,
     busy-polling for up to ``spin_s`` after each before blocking; returns once the queryable is
-    undeclared (its channel closed). ``handle`` catches everything itself (no exception leaves a
-    Zenoh callback), so one bad query never ends the thread."""
+    undeclared or its session closed (its channel closed: quietly, whether the thread was spinning
+    or blocked). Any other receive error is logged and ends the thread (receiving is then broken:
+    going on would log it at every turn). ``handle`` catches everything itself (no exception leaves
+    a Zenoh callback), so one bad query never ends the thread."""
     # the handler's own methods, not the queryable's: a recv on the queryable holds it borrowed, so
     # undeclaring it from another thread would fail ("Already borrowed") and the channel stay open
     channel = queryable.handler
-    try_recv, clock = channel.try_recv, time.perf_counter
+    try_recv, recv, clock = channel.try_recv, channel.recv, time.perf_counter
     while True:
-        query = try_recv()
-        if query is None:
-            end = clock() + spin_s
-            while query is None and clock() < end:
-                query = try_recv()  # no system call; the GIL goes and comes back
+        try:
+            query = try_recv()
             if query is None:
-                try:
-                    query = channel.recv()  # blocks (without the GIL) until a query or the close
-                except Exception:  # noqa: BLE001 - the channel is closed: the queryable is undeclared
-                    return
+                end = clock() + spin_s
+                while query is None and clock() < end:
+                    query = try_recv()  # no system call; the GIL goes and comes back
+                if query is None:
+                    query = recv()  # blocks (without the GIL) until a query or the close
+        except Exception as exc:  # noqa: BLE001 - zenoh.ZError, whose closed case is the normal end
+            if not channel_closed(exc):
+                log.exception("hot filter thread: receiving a query failed; the thread ends, so this "
+                              "service answers no filter query until it is restarted")
+            return
         try:
             handle(query)
         except Exception:  # noqa: BLE001 - the handlers catch their own; this is the last guard
