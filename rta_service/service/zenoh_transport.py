@@ -104,6 +104,9 @@ class ZenohTransport:
         self.session: zenoh.Session | None = None
         self._publishers: dict[str, Any] = {}
         self._encodings = {e: zenoh.Encoding(e) for e in P.ENCODINGS}  # built once, not per reply
+        # each served agent's exact filter key -> the agent: one lookup tells a plain query (no wildcard,
+        # not the team key) and names its agent; any other key takes the keyexpr checks
+        self._filter_agents = {keys.filter(a): a for a in host.agent_names}
         self._stack = contextlib.ExitStack()
         self._election: ReplicaElection | None = None
         # the gate: only a leader hands messages to the host (a plain bool: read once per message)
@@ -153,10 +156,16 @@ class ZenohTransport:
     def _on_filter(self, query):
         try:
             key = query.key_expr
-            if not self._leading or is_wildcard(key) or is_team(key):  # a standby, a discovery sweep, or the team key
+            name = str(key)
+            agent = self._filter_agents.get(name)
+            if agent is None:  # not a served agent's exact key: a discovery sweep, the team key, another agent
+                if not self._leading or is_wildcard(name) or is_team(name):
+                    return
+                agent = agent_of(name)  # an agent not served here: the host's unknown_agent
+            elif not self._leading:  # a standby
                 return
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            ok, body, enc = self.host.handle_filter(agent_of(key), payload, _encoding_name(query.encoding))
+            ok, body, enc = self.host.handle_filter(agent, payload, _encoding_name(query.encoding))
             if ok:
                 query.reply(key, body, encoding=self._encodings[enc], attachment=self._attachment)
             else:
