@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from operator import itemgetter
 from typing import Any, NamedTuple
 
 import jax
@@ -36,6 +37,13 @@ SOURCE_JAX = 1  # the JAX propagator
 SOURCE_EXTERNAL = 2  # an external simulator (FMU, ...)
 SOURCE_MODEL_FALLBACK = 3  # the external simulator failed; the JAX model was used for this call
 SOURCE_NAMES = {SOURCE_NONE: None, SOURCE_JAX: "jax", SOURCE_EXTERNAL: "external", SOURCE_MODEL_FALLBACK: "model_fallback"}
+
+# The flags and codes of the object form's vectors, in the order they lie there: PackedLayout derives
+# every offset from these (pack, pack_fallback, patch_fallback, failed, result and rows), so a change
+# here is the whole change. Names are FilterInfo's fields.
+OUTPUT_FLAGS = ("intervening", "status", "fallback", "mode", "source")  # the output's, after u
+FALLBACK_FLAGS = ("mode", "intervening")  # the deferred fallback's, after its u
+_DECODED = ("intervening", "status", "fallback", "mode", "source")  # the order result/rows read them in
 
 
 class InvalidInputError(ValueError):
@@ -159,26 +167,34 @@ class PackedLayout:
                   | active (r) | points (r) | h (c) | φ (c)]
         fallback [state' (k) | u (m) | mode, intervening]
 
-    with ``k`` the flat filter state's size, ``r`` the reported rows and ``c``
-    the constraints. A team's vectors stack N agents' states, commands and
+    (the flags in the order of ``OUTPUT_FLAGS`` and ``FALLBACK_FLAGS``) with
+    ``k`` the flat filter state's size, ``r`` the reported rows and ``c`` the
+    constraints. A team's vectors stack N agents' states, commands and
     outputs (:meth:`split_team_inputs`; outputs one row per agent). Flags and
     codes are exact small floats (bool/int -> float64), so ``== 1.0`` and a
     float key into ``MODE_NAMES`` (1.0 == 1) read them back exactly.
     """
 
     __slots__ = ("state_size", "n", "m", "row_labels", "constraint_names", "state", "u", "failed",
-                 "_flags", "_active", "_points", "_h", "_phi")
+                 "_flags", "_decoded", "_get_flags", "_patched", "_active", "_points", "_h", "_phi")
 
     def __init__(self, state_size: int, n: int, m: int, row_labels, constraint_names):
         k, r, c = int(state_size), len(row_labels), len(constraint_names)
         self.state_size, self.n, self.m = k, int(n), int(m)
         self.row_labels, self.constraint_names = tuple(row_labels), tuple(constraint_names)
-        o = k + m  # the five flags and codes start here
+        o = k + m  # the flags and codes start here, in both the output and the fallback vector
         self.state = slice(0, k)
         self.u = slice(k, o)
-        self.failed = o + 2  # the fallback flag: 1.0 where the decision failed
-        self._flags = slice(o, o + 5)
-        o += 5
+        at = {name: o + i for i, name in enumerate(OUTPUT_FLAGS)}
+        self.failed = at["fallback"]  # the fallback flag: 1.0 where the decision failed
+        self._flags = slice(o, o + len(OUTPUT_FLAGS))
+        cols = [at[name] for name in _DECODED]  # the output's flag columns, in _DECODED's order
+        in_order = cols == list(range(o, o + len(cols)))  # as laid out now: a slice (faster than a list)
+        self._decoded = slice(o, o + len(cols)) if in_order else cols
+        self._get_flags = itemgetter(self._decoded) if in_order else itemgetter(*cols)
+        # the deferred fallback's patch: (output index, fallback vector index) per fallback flag
+        self._patched = tuple((at[name], o + i) for i, name in enumerate(FALLBACK_FLAGS))
+        o += len(OUTPUT_FLAGS)
         self._active, self._points = slice(o, o + r), slice(o + r, o + 2 * r)
         o += 2 * r
         self._h, self._phi = slice(o, o + c), slice(o + c, o + 2 * c)
@@ -199,14 +215,15 @@ class PackedLayout:
     @staticmethod
     def pack(flat_state, u, info: FilterInfo) -> jax.Array:
         """The output vector of one step."""
-        flags = jnp.stack([info.intervening, info.status, info.fallback, info.mode, info.source]).astype(jnp.float64)
+        flags = jnp.stack([getattr(info, name) for name in OUTPUT_FLAGS]).astype(jnp.float64)
         return jnp.concatenate([flat_state, u, flags, info.active.astype(jnp.float64), info.points.astype(jnp.float64),
                                 info.h, info.phi])
 
     @staticmethod
     def pack_fallback(flat_state, u, mode, intervening) -> jax.Array:
         """The fallback program's vector: the state and action a failed decision gets instead."""
-        return jnp.concatenate([flat_state, u, jnp.stack([mode, intervening]).astype(jnp.float64)])
+        given = {"mode": mode, "intervening": intervening}
+        return jnp.concatenate([flat_state, u, jnp.stack([given[name] for name in FALLBACK_FLAGS]).astype(jnp.float64)])
 
     # -- the deferred fallback (host) -----------------------------------------
     def fallback_inputs(self, inputs: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -220,14 +237,14 @@ class PackedLayout:
         """Write a fallback vector ``fb`` over the output ``out``, in place (rows broadcast)."""
         o = self.u.stop
         out[..., :o] = fb[..., :o]  # state' and u
-        out[..., o] = fb[..., o + 1]  # intervening
-        out[..., o + 3] = fb[..., o]  # mode
+        for to, frm in self._patched:  # mode and intervening; status, fallback and source stay the step's
+            out[..., to] = fb[..., frm]
 
     # -- the decision record (host) --------------------------------------------
     def result(self, vals: list, u: np.ndarray) -> FilterResult:
         """The :class:`FilterResult` of one output vector, given as a list, and its action ``u``."""
         # List slicing: per-element numpy access costs more than the rest together.
-        intervening, status, fallback, mode, source = vals[self._flags]
+        intervening, status, fallback, mode, source = self._get_flags(vals)  # _DECODED's order
         act = vals[self._active]
         active = _active_labels(self.row_labels, act, vals[self._points]) if 1.0 in act else ()
         h, phi = vals[self._h], vals[self._phi]
@@ -251,7 +268,7 @@ class PackedLayout:
         """Every row of a team's output ``out`` (one row per agent) decoded at once: numpy over the
         batch and one ``tolist`` per field (a per-row decode costs ~15 µs an agent, most of a
         64-agent step's host time); Python per row only to name codes and active rows."""
-        flags = out[:, self._flags].tolist()  # per row: intervening, status, fallback, mode, source
+        flags = out[:, self._decoded].tolist()  # per row, in _DECODED's order: intervening, status, fallback, mode, source
         rows, cols = np.nonzero(out[:, self._active] == 1.0)  # every active entry, row by row
         active: list[tuple[str, ...]] = [()] * len(flags)
         if rows.size:
