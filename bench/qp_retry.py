@@ -9,7 +9,8 @@ alternates), so both sides see the same machine load. The baseline's package is 
 ``rta_base`` (``bench/filter_ab.py``). Every shape's exact solver is compiled before the timing.
 
 Prints one JSON object: per side, the problems whose status is not ``ok`` (all are feasible), the
-statuses, ``ok`` answers that differ from quadprog's by more than 1e-6 relative (``wrong``), and the
+statuses, ``ok`` answers that differ from quadprog's by more than 1e-6 relative or, where quadprog
+refuses a degenerate problem, lack a KKT certificate (``wrong``), and the
 solve time p50/p99/max in µs; the load average before and after.
 
     python bench/qp_retry.py --baseline 06948fc [--seeds 999 1000 1001] [--per-shape 1000]
@@ -36,7 +37,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from rta_service.qp import solve_qp  # noqa: E402
 from rta_service import status as st  # noqa: E402
 from filter_ab import import_baseline  # noqa: E402
-from qp_problems import ALL_SHAPES, close, feasible_batch, infeasible_batch, reference  # noqa: E402
+from qp_problems import ALL_SHAPES, close, feasible_batch, infeasible_batch, kkt_optimal, reference  # noqa: E402
 
 
 def summary(statuses, times, wrong):
@@ -80,15 +81,16 @@ def main(argv=None) -> None:
                     continue
                 for k in range(a.per_shape):
                     prob = [x[k] for x in data]
-                    zr = None
+                    zr = False  # quadprog's answer once asked (None: it refuses this degenerate problem)
                     for name in order if k % 2 == 0 else order[::-1]:
                         t0 = time.perf_counter()
                         sol = sides[name](*prob, backend="osqp")
                         times[name].append(time.perf_counter() - t0)
                         statuses[name].append(int(sol.status))
                         if int(sol.status) == st.OK:
-                            zr = reference(prob) if zr is None else zr
-                            wrong[name] += zr is not None and not close(sol.z, zr)
+                            zr = reference(prob) if zr is False else zr
+                            right = close(sol.z, zr) if zr is not None else kkt_optimal(sol.z, *prob)
+                            wrong[name] += not right
         out["sides"] = {name: summary(statuses[name], times[name], wrong[name]) for name in sides}
     out["load_after"] = os.getloadavg()
     print(json.dumps(out))
