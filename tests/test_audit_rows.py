@@ -101,18 +101,19 @@ def test_nothing_of_a_decision_is_held_after_put(tmp_path):
 
 
 def test_a_queued_row_holds_nothing_the_garbage_collector_follows():
-    """A queued decision is untracked by the first collection that finds it (its own objects are a
-    tuple and bytes; its name tuples are interned), never promoted; the previous queue kept every
-    reply's dict and lists tracked until the writer came, and they were walked and promoted."""
+    """A queued decision is untracked by the second collection that finds it (its own objects are
+    tuples of strings and floats, and bytes: the first collection untracks the inner tuples, the
+    second the row); the previous queue kept every reply's dict and lists tracked until the writer
+    came, walked by every collection and promoted (a dict in a row would keep it tracked too)."""
     ring = R.RowRing(64)
-    ring.put(_decision(1))
-    gc.collect()  # the interned name tuples: untracked once, for good
     for i in range(40):
         ring.put(_decision(i))
     gc.collect()
+    gc.collect()
     queued = [r for r in ring._rows if r is not None]
-    assert len(queued) == 41
+    assert len(queued) == 40
     assert not any(gc.is_tracked(r) for r in queued)
+    assert not any(gc.is_tracked(f) for r in queued for f in r)
 
 
 def test_a_full_ring_drops_and_the_writer_steps_over_the_drops():

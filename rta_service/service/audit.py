@@ -101,10 +101,11 @@ class AuditLog:
             raise ConfigError("audit", f"the configuration cannot be written to the audit header: {exc}") from None
         self._session = uuid.uuid4().hex
         # the queue: rows the deciding threads fill in place (audit_rows: why not a queue of records)
-        self._ring = R.RowRing(MAX_PENDING)
         self._flush_records = int(settings.flush_records)
         self._flush_s = settings.flush_ms / 1000.0
-        self._wake = threading.Event()
+        self._wake = threading.Event()  # set by the ring's put once flush_records are pending
+        self._ring = R.RowRing(MAX_PENDING, self._wake, self._flush_records, self._refused)
+        self.put = self._ring.put  # the hot path is the ring's own put: one Python call a record, not two
         self._stop = threading.Event()
         self._closed = False
         self._drop_lock = threading.Lock()
@@ -125,16 +126,16 @@ class AuditLog:
 
     # ------------------------------------------------------------------ the hot path
     def put(self, rec: Record) -> None:
-        """Copy one record into the queue's next row (never blocks, never raises, takes no lock)."""
-        ring = self._ring
-        why = "closed" if self._closed else ring.put(rec)
-        if why is not None:
-            agent = str(rec[2]) if type(rec) is tuple and len(rec) > 2 else "?"
-            self._drop({agent: 1}, "audit log closed" if why == "closed" else f"audit queue full ({MAX_PENDING} records)"
-                       if why == R.FULL else f"not an audit record: {rec!r:.100}")
-            return
-        if ring.claimed - ring.taken >= self._flush_records and not self._wake.is_set():  # is_set: a read; set(): a lock
-            self._wake.set()
+        """Copy one record into the queue's next row (never blocks, never raises, takes no lock). An
+        instance's ``put`` is its ring's (:meth:`~rta_service.service.audit_rows.RowRing.put`, bound
+        in ``__init__``); this is its description, and what a subclass would call."""
+        self._ring.put(rec)
+
+    def _refused(self, rec, why: str) -> None:
+        """The ring did not keep ``rec``: counted dropped, with why."""
+        agent = str(rec[2]) if type(rec) is tuple and len(rec) > 2 else "?"
+        self._drop({agent: 1}, "audit log closed" if why == R.CLOSED else f"audit queue full ({MAX_PENDING} records)"
+                   if why == R.FULL else f"not an audit record: {rec!r:.100}")
 
     def drain_soon(self) -> None:
         """Wake the writer now (as ``flush_records`` pending would): benches and tests that wait for a write."""
@@ -165,7 +166,7 @@ class AuditLog:
         self._wake.set()
         if self._thread.is_alive():
             self._thread.join(timeout=CLOSE_TIMEOUT_S)
-        self._closed = True
+        self._closed = self._ring.closed = True
         if self._thread.is_alive():  # stuck in a write (a hung disk): shut down anyway, the rest counted as lost
             rows, lost = self._ring.take(final=True)
             left = collections.Counter(r[2] for r in rows)

@@ -36,8 +36,10 @@ preempted between its claim and its store: it is taken at the next pass). A clai
 from __future__ import annotations
 
 import itertools
+import operator
 import struct
 import sys
+from typing import Any
 
 import numpy as np
 
@@ -51,6 +53,7 @@ _N_SCALARS = len(_SCALARS)
 RECORD_LEN = 12  # (kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at): audit.Record
 FULL = "full"  # put's answers when a record is not kept
 NOT_A_RECORD = "not a record"
+CLOSED = "closed"
 
 
 class Slow(tuple):
@@ -62,10 +65,14 @@ class Slow(tuple):
 class RowRing:
     """``capacity`` rows (a power of two), filled by the deciding threads, emptied by the writer."""
 
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, wake: Any = None, wake_at: int = 1, on_drop: Any = None):
+        """``wake`` (a ``threading.Event``, optional): set by :meth:`put` once ``wake_at`` rows are
+        pending. ``on_drop(rec, why)`` (optional): called for a record :meth:`put` does not keep."""
         if capacity <= 0 or capacity & (capacity - 1):
             raise ValueError(f"capacity {capacity}: a power of two is needed")
         self.capacity = capacity
+        self.closed = False  # set by the log's close(): every later put is refused (CLOSED)
+        self._wake, self._wake_at, self._on_drop = wake, wake_at, on_drop
         self._mask = capacity - 1
         self._rows: list = [None] * capacity
         self._claims = itertools.count()
@@ -78,21 +85,55 @@ class RowRing:
 
     # ------------------------------------------------------------------ the deciding threads
     def put(self, rec: tuple) -> str | None:
-        """Copy one record into a row: None, or why it was not kept (the caller counts it dropped)."""
+        """Copy one record into a row: None, or why it was not kept (also handed to ``on_drop``).
+
+        Written as one function on purpose (the log's ``put`` *is* this bound method, and the row is
+        built here, not in a helper): the deciding thread runs it just after the filter, its caches
+        full of the filter's data, where each Python call level or C function costs several times
+        what it costs in a loop (about 0.3 to 0.5 µs each, measured in the served loop). So the
+        reply's fields come out in one ``itemgetter`` call, ``u`` and the constraint values go into
+        one ``struct.pack`` (one bytes object; the writer splits them a block at a time), ``x`` and
+        ``u_des`` are one ``tobytes`` each, and the name tuples are interned by one dict lookup."""
+        if self.closed:
+            return self._refused(rec, CLOSED)
         k = next(self._claims)
         self.claimed = k + 1  # a racing thread may store an older k: a gauge only
-        if k - self.taken >= self.capacity:
+        pending = k - self.taken
+        if pending >= self.capacity:
             self.holes[k] = True
-            return FULL
-        try:
-            row = _fast_row(*rec)
+            return self._refused(rec, FULL)
+        try:  # the fast row (the module docstring: its fields)
+            kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at = rec
+            if x.dtype is not _F64 or u_des.dtype is not _F64 or x.ndim != 1 or u_des.ndim != 1:
+                raise TypeError("not 1-D float64 vectors")  # (None: AttributeError) the record path
+            u, values, active, status, fallback, intervening, latency = _REPLY(reply)
+            nu = len(u)
+            n = nu + len(values)
+            packer = _PACKERS.get(n)
+            if packer is None:
+                packer = _PACKERS.setdefault(n, struct.Struct(f"<{n}d"))
+            names, active = tuple(values), tuple(active)
+            got, act = _INTERNED.get(names), _INTERNED.get(active)
+            stale = reply.get("stale")
+            row = (kind, op, agent, seq, t, at, dt, _interned(active) if act is None else act, status, fallback,
+                   intervening, latency, None if stale is None else _interned(tuple(stale)), code, message,
+                   _interned(names) if got is None else got, nu, packer.pack(*u, *values.values()), x.tobytes(),
+                   u_des.tobytes())
         except Exception:  # noqa: BLE001 - anything unusual: kept as it is, encoded the slow way
             if type(rec) is not tuple or len(rec) != RECORD_LEN:
                 self.holes[k] = True
-                return NOT_A_RECORD
+                return self._refused(rec, NOT_A_RECORD)
             row = Slow(rec)
         self._rows[k & self._mask] = row  # last: the row is published (the writer takes it from now on)
+        wake = self._wake
+        if pending >= self._wake_at - 1 and wake is not None and not wake.is_set():  # is_set: a read; set(): a lock
+            wake.set()
         return None
+
+    def _refused(self, rec, why: str) -> str:
+        if self._on_drop is not None:
+            self._on_drop(rec, why)
+        return why
 
     # ------------------------------------------------------------------ the writer thread
     def take(self, final: bool = False) -> tuple[list, int]:
@@ -102,7 +143,7 @@ class RowRing:
         False: the caller counted them) are stepped over. The pass stops at the first claim not yet
         published (or not yet made). ``final`` (at close, no deciding thread left): every claim made
         is stepped over; ``lost`` counts those never published (0 otherwise)."""
-        rows, mask, lost = self._rows, self._mask, 0
+        rows, cap, lost = self._rows, self.capacity, 0
         k = self.taken
         # final: up to the exact claim count (that claim itself is never used). Otherwise up to the first
         # claim not published: past taken + capacity a slot can only be empty (its claim was a drop, as
@@ -110,16 +151,25 @@ class RowRing:
         end = next(self._claims) if final else None
         taken_rows: list = []
         while end is None or k < end:
-            slot = k & mask
-            r = rows[slot]
-            if r is None:
-                if self.holes.pop(k, None) is None:
-                    if not final:
-                        break  # not yet published, or not yet claimed: the next pass
-                    lost += 1
-            else:
-                rows[slot] = None
-                taken_rows.append(r)
+            # the run of published rows from k (three C loops: a slice, list.index, a slice store), within
+            # this lap of the ring and up to the claims made (the gauge; at close the exact count): a
+            # slice to the ring's end would copy up to 16384 slots a pass
+            slot = k & self._mask
+            run = rows[slot:min(cap, slot + max((self.claimed if end is None else end) - k, 1))]
+            try:
+                n = run.index(None)
+            except ValueError:
+                n = len(run)
+            if n:
+                taken_rows += run if n == len(run) else run[:n]
+                rows[slot:slot + n] = [None] * n
+                k += n
+                continue
+            # an empty slot at k: a drop to step over, or the end of this pass
+            if self.holes.pop(k, None) is None:
+                if not final:
+                    break  # not yet published, or not yet claimed: the next pass
+                lost += 1
             k += 1
         self.taken = k
         return taken_rows, lost
@@ -130,34 +180,15 @@ _INTERNED: dict[tuple, tuple] = {}  # name tuples (active rows, values' names): 
 INTERNED_MAX = 4096  # beyond this many distinct tuples, a row keeps its own
 
 
-def _f64s(v) -> bytes:
-    n = len(v)
-    packer = _PACKERS.get(n)
-    if packer is None:
-        packer = _PACKERS.setdefault(n, struct.Struct(f"<{n}d"))
-    return packer.pack(*v)
+_PACKERS: dict[int, struct.Struct] = {}  # "<nd" by length: a row's u and values as little-endian float64 bytes
+_INTERNED: dict[tuple, tuple] = {}  # name tuples (active rows, values' names): one object a distinct tuple
+INTERNED_MAX = 4096  # beyond this many distinct tuples, a row keeps its own
+_REPLY = operator.itemgetter("u", "values", "active", "status", "fallback", "intervening", "latency_us")
 
 
 def _interned(names: tuple) -> tuple:
-    got = _INTERNED.get(names)
-    if got is not None:
-        return got
-    if len(_INTERNED) < INTERNED_MAX:
-        _INTERNED[names] = names
-    return names
-
-
-def _fast_row(kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at) -> tuple:
-    """A record as a fast row, or :class:`Slow` (raises for a reply that is not a reply). A row's own
-    objects are the row tuple and bytes (untracked by the GC); the name tuples are interned."""
-    if reply is None or x is None or u_des is None or x.dtype is not _F64 or u_des.dtype is not _F64 \
-            or x.ndim != 1 or u_des.ndim != 1:
-        return Slow((kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at))
-    values = reply["values"]
-    stale = reply.get("stale")
-    return (kind, op, agent, seq, t, at, dt, _interned(tuple(reply["active"])), reply["status"], reply["fallback"],
-            reply["intervening"], reply["latency_us"], None if stale is None else _interned(tuple(stale)), code, message,
-            _interned(tuple(values)), _f64s(values.values()), _f64s(reply["u"]), x.tobytes(), u_des.tobytes())
+    got = _INTERNED.setdefault(names, names) if len(_INTERNED) < INTERNED_MAX else _INTERNED.get(names)
+    return names if got is None else got
 
 
 def columns(rows: list, records: range) -> dict:
@@ -167,17 +198,28 @@ def columns(rows: list, records: range) -> dict:
         return F.columns([_as_record(r) for r in rows], records)
     fields = list(zip(*rows))  # one transposition: a tuple a field
     s = dict(zip(_SCALARS, fields))
-    names, values, u, x, u_des = fields[_N_SCALARS:]
+    names, nus, nums, x, u_des = fields[_N_SCALARS:]
     index = {k: i for i, k in enumerate(dict.fromkeys(names))}
+    u, values = _split_numbers(nus, nums)
     cols = {"record": list(records), "kind": s["kind"], "op": s["op"], "agent": s["agent"], "seq": s["seq"],
             "t": s["t"], "at": s["at"], "dt": s["dt"], "x": [_lengths(x, 8), _joined(x)],
-            "u_des": [_lengths(u_des, 8), _joined(u_des)],
-            "u": [_lengths(u, 8), b"".join(u)],
-            "values": [list(map(index.__getitem__, names)), b"".join(values)],
+            "u_des": [_lengths(u_des, 8), _joined(u_des)], "u": [list(nus), u],
+            "values": [list(map(index.__getitem__, names)), values],
             "active": s["active"], "status": s["status"], "fallback": s["fallback"],
             "intervening": s["intervening"], "latency_us": s["latency_us"], "stale": s["stale"], "code": s["code"],
             "message": s["message"]}  # the order of audit_format.columns: the same bytes
     return {"n": len(rows), "columns": cols, "names": [list(k) for k in index]}
+
+
+def _split_numbers(nus: tuple, nums: tuple) -> tuple[bytes, bytes]:
+    """The block's ``u`` bytes and constraint-value bytes from each row's one run of both (``nus``:
+    each row's ``u`` length): one reshape and two strided copies when every row has the same shape
+    (the usual block), else a slice a row."""
+    if len(set(nus)) == 1 and len(set(map(len, nums))) == 1:
+        width = len(nums[0]) // 8
+        both = np.frombuffer(b"".join(nums), dtype="<f8").reshape(len(nums), width)
+        return both[:, :nus[0]].tobytes(), both[:, nus[0]:].tobytes()
+    return (b"".join(b[:8 * k] for b, k in zip(nums, nus)), b"".join(b[8 * k:] for b, k in zip(nums, nus)))
 
 
 _LITTLE = sys.byteorder == "little"
@@ -202,9 +244,9 @@ def _as_record(row) -> tuple:
     if type(row) is not tuple:
         return tuple(row)
     (kind, op, agent, seq, t, at, dt, active, status, fallback, intervening, latency, stale, code, message,
-     names, values, u, x, u_des) = row
-    reply = {"u": np.frombuffer(u, dtype="<f8").tolist(),
-             "values": dict(zip(names, np.frombuffer(values, dtype="<f8").tolist(), strict=True)), "active": active,
+     names, nu, nums, x, u_des) = row
+    both = np.frombuffer(nums, dtype="<f8").tolist()
+    reply = {"u": both[:nu], "values": dict(zip(names, both[nu:], strict=True)), "active": active,
              "status": status, "fallback": fallback, "intervening": intervening, "latency_us": latency, "stale": stale}
     return (kind, op, agent, seq, t, np.frombuffer(x, dtype=_F64), np.frombuffer(u_des, dtype=_F64), dt, reply, code,
             message, at)
