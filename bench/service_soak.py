@@ -129,7 +129,9 @@ class Service:
         self.p = subprocess.Popen([sys.executable, "-m", "rta_service.cli", "serve", "--config", cfg, "--service-name", SERVICE,
                                    "--listen", self.endpoint] + (["--audit-log", self.audit_path] if audit else []), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                                   env=dict(os.environ, PYTHONUNBUFFERED="1",
-                                           **({"PYTHONPATH": os.path.abspath(service_root)} if service_root else {})))
+                                           **({"PYTHONPATH": os.path.abspath(service_root)} if service_root else {})),
+                                  # -m puts the working folder first on sys.path: the tree the service imports
+                                  cwd=os.path.abspath(service_root) if service_root else None)
 
     @property
     def endpoint(self) -> str:
@@ -214,6 +216,7 @@ class ReplyCheck:
         self.agents, self.seq0, self.bounds = len(keys), seq0, bounds
         self.decode = (lambda b: msgpack.unpackb(b, raw=False)) if encoding == "msgpack" else orjson.loads
         self.ok = self.zenoh_errors = 0
+        self.check_cpu_s = 0.0  # the callback's own CPU (decode and checks), to tell it from Zenoh's
         self.refused: dict[str, int] = {}
         self.bad: dict[str, int] = {}
 
@@ -224,7 +227,13 @@ class ReplyCheck:
         self.bad[why] = self.bad.get(why, 0) + 1
 
     def on_reply(self, reply) -> None:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.thread_time()
+        try:
+            self._on_reply(reply, now)
+        finally:
+            self.check_cpu_s += time.thread_time() - cpu
+
+    def _on_reply(self, reply, now: float) -> None:
         try:
             sample = reply.ok
             if sample is None:
@@ -356,6 +365,7 @@ def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: flo
         "service_cpu_us_per_request": cpu_per_request_us(cpu0, cpu1, int(ok.sum())),
         "client_cpu_us_per_request": round((client_cpu1 - client_cpu0) / max(int(ok.sum()), 1) * 1e6, 1),
         "client_cpu_by_thread": cpu_per_request_us(client_threads0, client_threads1, int(ok.sum())),
+        "client_reply_check_us": round(out.check_cpu_s / max(out.outcomes(), 1) * 1e6, 1),  # of rx-: the decode and checks
     }
 
 

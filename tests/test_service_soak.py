@@ -155,3 +155,33 @@ def test_a_soak_whose_replies_are_fail_safes_counts_every_one_bad():
     report = _run("--rate", "50", "--seconds", "1", "--u-des", f"{FAULT_TRIGGER},0")
     assert report["sent"] == 150 and report["answered"] == 0 and report["bad"] == 150, report
     assert report["bad_reasons"] == {"status": 150} and report["unanswered"] == 0 and report["overloaded"] is True
+
+
+# ---------------------------------------------------------------- the latency window (what a soak's RSS slope was)
+def test_the_latency_window_holds_the_last_values_and_allocates_nothing_per_request():
+    """Defect: each agent's latency window was a deque of Python floats, which grew the service by
+    ~0.25 MB per agent until it held 8192 (82 s at 100 Hz): most of a soak's RSS slope. Now a ring
+    allocated with the agent: appending keeps nothing."""
+    import tracemalloc
+
+    from rta_service.service.agent import LATENCY_WINDOW, AgentRuntime
+
+    rt = AgentRuntime("agent1", rta=None, deadline=0.5)
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        for i in range(LATENCY_WINDOW + 100):
+            rt.latencies.append(float(i) * 1.5)
+        grown = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+    assert grown < 1024, grown  # the deque kept 8192 floats: about 260 kB
+    held = np.sort(rt.latencies.values())
+    np.testing.assert_array_equal(held, np.arange(100, LATENCY_WINDOW + 100) * 1.5)  # the last ones, the first overwritten
+    lat = rt.counters()["latency_us"]
+    assert lat["n"] == LATENCY_WINDOW and lat["max"] == (LATENCY_WINDOW + 99) * 1.5
+    assert lat["p50"] == pytest.approx(float(np.percentile(held, 50)))
+    rt.clear_counters()
+    assert rt.counters()["latency_us"] == {"n": 0, "p50": None, "p90": None, "p99": None, "max": None}
+    rt.latencies.append(7.0)
+    assert rt.latencies.values().tolist() == [7.0] and len(rt.latencies) == 1

@@ -7,6 +7,7 @@ around a decision); nothing here knows about a transport.
 
 from __future__ import annotations
 
+import array
 import collections
 import threading
 import time
@@ -18,6 +19,37 @@ import numpy as np
 from rta_service.service import protocol as P
 
 LATENCY_WINDOW = 8192  # the status' latency percentiles are over the last this many requests
+
+
+class LatencyWindow:
+    """The last ``size`` latencies (µs) of an agent, in a ring of float64 allocated (and touched)
+    when the agent is built: an append allocates nothing and keeps no object. (A deque of Python
+    floats grew by ~0.25 MB per agent while it filled, 82 s at 100 Hz, which was most of the RSS
+    slope of a soak.) Appends happen under the agent's lock; a status read meanwhile sees every
+    value written so far, in no particular order (percentiles and max need none)."""
+
+    __slots__ = ("_buf", "_size", "_next", "_n")
+
+    def __init__(self, size: int = LATENCY_WINDOW):
+        self._buf = array.array("d", bytes(8 * size))
+        self._size, self._next, self._n = size, 0, 0
+
+    def append(self, value: float) -> None:
+        i = self._next
+        self._buf[i] = value
+        self._next = i + 1 if i + 1 < self._size else 0
+        if self._n < self._size:
+            self._n += 1
+
+    def clear(self) -> None:
+        self._next = self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def values(self) -> np.ndarray:
+        """A copy of the values held (the first ``len`` slots: the ring fills from slot 0)."""
+        return np.frombuffer(self._buf, dtype=np.float64, count=self._n).copy()
 
 
 @dataclass
@@ -38,7 +70,7 @@ class AgentRuntime:
     watchdog: int = 0
     stale_state: int = 0
     safe_published: int = 0
-    latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=LATENCY_WINDOW))
+    latencies: LatencyWindow = field(default_factory=LatencyWindow)
     error_codes: collections.Counter = field(default_factory=collections.Counter)
 
     # ---------------------------------------------------------------- seq / t rules
@@ -81,7 +113,7 @@ class AgentRuntime:
         self.error_codes[code] += 1
 
     def counters(self) -> dict:
-        lat = np.asarray(self.latencies, dtype=np.float64)
+        lat = self.latencies.values()
         if lat.size:
             p50, p90, p99 = np.percentile(lat, [50, 90, 99])
             latency = {"n": int(lat.size), "p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(lat.max())}
