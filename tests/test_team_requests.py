@@ -20,7 +20,7 @@ from rta_service.service import replay as R
 from rta_service.service.config import AuditSettings, ServiceConfig
 from rta_service.service.host import ServiceHost
 from rta_service.service.scenario import load_scenario
-from rta_service.service.team_requests import OP_TEAM, TeamRequests
+from rta_service.service.team_requests import OP_TEAM, TeamRequests, parse_team_reply
 
 COMPARED = ("u", "values", "active", "status", "fallback", "intervening")
 DT = 1.0
@@ -353,7 +353,7 @@ def test_a_nonfinite_constraint_value_reaches_the_json_reply_as_nan(fresh, scena
 
 
 # ---------------------------------------------------------------- the audit log and replay
-def test_team_decisions_are_audited_per_agent_and_replay_recomputes_them(scenario, tmp_path):
+def test_team_decisions_are_audited_as_team_records_and_replay_recomputes_them(scenario, tmp_path):
     path = str(tmp_path / "audit.log")
     host = make_host(scenario, audit=AuditSettings(path=path, flush_records=1))
     host.start()
@@ -370,8 +370,10 @@ def test_team_decisions_are_audited_per_agent_and_replay_recomputes_them(scenari
     status, report = R.replay([path])
     assert status == R.EXIT_IDENTICAL, R.format_report(status, report)
     recs = F.read_log(path).records
-    team_decides = [r for r in recs if r["op"] == OP_TEAM and r["kind"] == F.DECIDE]
-    assert len(team_decides) == 19 and report["differences"] == []
+    teams = [r for r in recs if r["kind"] == F.TEAM]  # one a team program call, its members in the request's order
+    assert [len(r["team"]["agents"]) for r in teams] == [5, 5, 4, 5] and report["differences"] == []
+    assert [m["agent"] for m in teams[2]["team"]["agents"]] == [a for a in scenario.agents if a != "deputy5"]
+    assert not [r for r in recs if r["op"] == OP_TEAM and r["kind"] == F.DECIDE]  # none decided alone here
     assert [r["kind"] for r in recs if r["op"] == OP_TEAM and r["agent"] == "deputy5"].count(F.FAIL_SAFE) == 1
     assert report["compared"] >= 19 + 4 + 1
 
@@ -425,6 +427,102 @@ def test_team_request_over_zenoh(served):
     with pytest.raises(RTARequestError) as exc:
         c.filter_team_raw(bad, [agents[0]])
     assert exc.value.code == P.E_LENGTH
+
+
+def test_team_requests_in_flight_over_zenoh(served):
+    """``filter_team_send``: several team requests in flight, read in order, are the closed loop's
+    decisions bit for bit; one the service receives after a later seq of its agents is each agent's
+    ``seq_regression`` (typed, never decided or dropped); a result is read once."""
+    from rta_service.service.demo import make_scenario
+
+    _, c = served
+    sc = make_scenario()
+    x, agents = sc.initial_state(), list(sc.agents)
+    steps = [{a: np.array([0.9, -0.4]) * (i + 1) * (k + 1) for i, a in enumerate(agents)} for k in range(3)]
+    c.reset()
+    closed = [c.filter_team(u, x, 0.05, t=0.05 * k, seq=k) for k, u in enumerate(steps)]
+    c.reset()
+    pending = [c.filter_team_send(u, x, 0.05, t=0.05 * k, seq=k) for k, u in enumerate(steps)]
+    piped = [p.result() for p in pending]
+    for k, (want, got) in enumerate(zip(closed, piped)):
+        assert got.seq == k and got.errors == {} and set(got.replies) == set(agents)
+        assert all(same_decision(got.replies[a].raw, want.replies[a].raw) for a in agents)
+    assert sum(r.replies[a].intervening for r in piped for a in agents) > 0
+    with pytest.raises(RuntimeError, match="already read"):
+        pending[0].result()
+    late = c.filter_team_send(steps[0], x, 0.05, t=1.0, seq=20)
+    early = c.filter_team_send(steps[1], x, 0.05, t=0.9, seq=19)
+    assert late.result().errors == {}
+    r = early.result()
+    assert r.replies == {} and set(r.errors) == set(agents)
+    assert {e.code for e in r.errors.values()} == {P.E_SEQ}
+
+
+def test_the_team_program_is_traced_once(fresh, scenario):
+    """Whole-team and part-of-team requests, other states and periods: the one compiled step
+    program, no retracing per call (a trace costs seconds), no second program."""
+    th, _ = fresh
+    tf = next(iter(th.team_requests._teams.values()))
+    step = tf._programs.compiled["step"]
+    assert step._cache_size() == 1
+    for k, (x, u) in enumerate(states(scenario, 4)):
+        part = u if k % 2 == 0 else {a: u[a] for a in ("deputy4", "deputy2", "deputy3")}
+        got = team(th, team_body(k, float(k), x, part, dt=DT * (1.0 - 0.2 * k)))
+        assert got["vmapped"] == len(part) and list(got["agents"]) == list(part)
+    assert step._cache_size() == 1 and set(tf._programs.compiled) <= {"step", "fallback"}
+
+
+def _sent_reply(th, scenario) -> tuple[dict, list]:
+    """A team reply as the service sent it (msgpack, decoded) and the agents asked for."""
+    x, u = next(iter(states(scenario, 1)))
+    ok, out, _ = th.handle_team_filter(team_body(0, 0.0, x, u, enc=P.MSGPACK), P.MSGPACK)
+    assert ok
+    return P.loads(out, P.MSGPACK), list(u)
+
+
+@pytest.mark.parametrize("field, value, code", [
+    ("u", [float("nan"), 0.0, 0.0], P.E_NONFINITE),
+    ("u", [0.0, float("-inf"), 0.0], P.E_NONFINITE),
+    ("u", [True, 0.0, 0.0], P.E_TYPE),
+    ("u", [10**400, 0.0, 0.0], P.E_TYPE),
+    ("u", [0.0, "1", 0.0], P.E_TYPE),
+    ("u", [0.0, None, 0.0], P.E_TYPE),
+    ("u", [], P.E_TYPE),
+    ("values", {"a": True}, P.E_TYPE),
+    ("values", {"a": 0.5, "b": "0.5"}, P.E_TYPE),
+    ("values", {"a": [0.5]}, P.E_TYPE),
+    ("values", [0.5], P.E_TYPE),
+    ("active", ["x", 1], P.E_TYPE),
+    ("active", "x", P.E_TYPE),
+    ("intervening", 1, P.E_TYPE),
+    ("latency_us", None, P.E_TYPE),
+    ("fallback", 3, P.E_TYPE),
+    ("seq", 1.0, P.E_TYPE),
+])
+def test_the_client_refuses_a_bad_entry_of_a_team_reply(fresh, scenario, field, value, code):
+    """The client's check of each entry (``parse_team_reply``: its one-pass type checks for the usual
+    entry) refuses what the full check refuses: a command that is not finite plain numbers, a
+    constraint value that is not a number, a name that is not a string, a wrong type."""
+    obj, agents = _sent_reply(fresh[0], scenario)
+    assert parse_team_reply(obj, agents) is not None  # as sent: accepted
+    obj["agents"]["deputy3"][field] = value
+    with pytest.raises(P.ProtocolError) as exc:
+        parse_team_reply(obj, agents)
+    assert exc.value.code == code
+
+
+def test_the_client_accepts_the_unusual_valid_entries_and_names_a_missing_field(fresh, scenario):
+    obj, agents = _sent_reply(fresh[0], scenario)
+    e = obj["agents"]["deputy2"]
+    e["u"] = [1e308, 1e308, -1e308]  # finite entries whose sum overflows: the full check accepts them
+    obj["agents"]["deputy4"]["u"] = [1, 0, -1]  # integers are numbers
+    obj["agents"]["deputy4"]["values"] = {"a": None, "b": np.float64(0.5), "c": 3, "d": float("nan")}
+    got = parse_team_reply(obj, agents)
+    assert got["deputy2"]["u"] == [1e308, 1e308, -1e308] and got["deputy4"]["u"] == [1, 0, -1]
+    del obj["agents"]["deputy5"]["status"]
+    with pytest.raises(P.ProtocolError, match="'status'") as exc:
+        parse_team_reply(obj, agents)
+    assert exc.value.code == P.E_MISSING
 
 
 def test_the_team_key_is_built_in_keyexpr_and_left_alone_by_the_per_agent_filter():

@@ -44,8 +44,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-FORMAT_VERSION = 2  # 2: column blocks (docs/audit.md, "Format"); 1: record arrays, still read
-READS = (1, 2)
+FORMAT_VERSION = 3  # 3: column blocks with the team column; 2: the same without it; 1: record arrays (both still read)
+READS = (1, 2, 3)
 MAGIC = b"RTAA"
 _FRAME = struct.Struct(">4sII")  # magic, payload length, CRC-32 of the payload
 FRAME_OVERHEAD = _FRAME.size
@@ -57,15 +57,19 @@ FAIL_SAFE = "fail_safe"  # streaming: the service's fail-safe instead of a decis
 WATCHDOG = "watchdog"  # the watchdog's fail-safe publish (the agent's own state part is stale)
 RESET = "reset"  # the agent's filter state and seq/t bookkeeping were reset
 REFUSED = "refused"  # a request (filter, desired, reset) refused with an error code
-KINDS = (DECIDE, RETRY, FAIL_SAFE, WATCHDOG, RESET, REFUSED)
+TEAM = "team"  # one call of a group's vmapped team program: its members' inputs and replies (format 3, "team")
+KINDS = (DECIDE, RETRY, FAIL_SAFE, WATCHDOG, RESET, REFUSED, TEAM)
 
 # The ops a record came from (its "op"): which message was answered.
 OP_FILTER, OP_DESIRED, OP_WATCHDOG, OP_RESET = "filter", "desired", "watchdog", "reset"
+OP_TEAM = "team"  # a team request (team_requests.OP_TEAM)
 
 # The fields of a record, in this order (format 1: its wire array; format 2: the columns; docs/audit.md, "Format").
 FIELDS = ("kind", "record", "op", "agent", "seq", "t", "at", "dt", "x", "u_des", "u", "values", "active", "status",
           "fallback", "intervening", "latency_us", "stale", "code", "message")
 VECTORS = ("x", "u_des", "u")
+TEAM_FIELD = "team"  # format 3: a column beside FIELDS, None but for a team record (team_payload, read as team_members)
+TEAM_MEMBER_FIELDS = ("agent", "seq", "u_des", "u", "values", "active", "status", "fallback", "intervening")
 _LITTLE = sys.byteorder == "little"
 
 
@@ -201,8 +205,13 @@ def columns(recs: list[tuple], records: list) -> dict:
     if n == 0:
         cols: dict = {f: [] for f in SCALARS}
         cols.update({f: [[], b""] for f in VECTORS}, values=[[], b""], record=[])
+        cols[TEAM_FIELD] = []
         return {"n": 0, "columns": cols, "names": []}
     kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at = zip(*recs)
+    team = [None] * n
+    if TEAM in kind:  # a team record's "reply" is its team payload: the team column, and its latency
+        team = [r if k == TEAM else None for k, r in zip(kind, reply)]
+        reply = tuple(None if k == TEAM else r for k, r in zip(kind, reply))
     try:  # every record with a reply (the usual block)
         u, values, active, status, fallback, intervening, latency = zip(*map(_reply_fields, reply))
         stale = list(map(dict.get, reply, itertools.repeat("stale")))
@@ -214,7 +223,9 @@ def columns(recs: list[tuple], records: list) -> dict:
     cols = {"record": list(records), "kind": kind, "op": op, "agent": agent, "seq": seq, "t": t, "at": at, "dt": dt,
             "x": _vector_column(x), "u_des": _vector_column(u_des), "u": _vector_column(u), "values": vals,
             "active": active, "status": status, "fallback": fallback, "intervening": intervening,
-            "latency_us": latency, "stale": stale, "code": code, "message": message}
+            "latency_us": latency, "stale": stale, "code": code, "message": message, TEAM_FIELD: team}
+    if team.count(None) != n:
+        cols["latency_us"] = [p["latency_us"] if p is not None else v for p, v in zip(team, latency)]
     return {"n": n, "columns": cols, "names": names}
 
 
@@ -238,12 +249,13 @@ def _split(lens: list, data: bytes, n: int, what: str) -> list:
     return out
 
 
-def from_columns(blk: dict, instance=None, replica=None) -> list[dict]:
-    """A format-2 block's record maps (raises ValueError / TypeError / IndexError when it is not one)."""
+def from_columns(blk: dict, instance=None, replica=None, version: int = FORMAT_VERSION) -> list[dict]:
+    """A format-2 or -3 block's record maps (raises ValueError / TypeError / IndexError when it is not
+    one). Format 3 has the ``team`` column (each record's ``team``: None, or :func:`team_members`)."""
     n, cols, names = blk.get("n"), blk.get("columns"), blk.get("names") or []
     if type(n) is not int or n < 0 or not isinstance(cols, dict):
         raise ValueError("a column block without its record count or columns")
-    missing = [f for f in FIELDS if f not in cols]
+    missing = [f for f in FIELDS + ((TEAM_FIELD,) if version >= 3 else ()) if f not in cols]
     if missing:
         raise ValueError(f"a column block without the columns {missing}")
     out = {}
@@ -263,10 +275,96 @@ def from_columns(blk: dict, instance=None, replica=None) -> list[dict]:
         raise ValueError("column 'values': a negative name index")
     flat = _split([-1 if s is None else len(s) for s in sets], data, n, "values")
     out["values"] = [None if s is None else dict(zip(s, v, strict=True)) for s, v in zip(sets, flat)]
+    team = cols.get(TEAM_FIELD) if version >= 3 else None
+    if team is not None and (not isinstance(team, (list, tuple)) or len(team) != n):
+        raise ValueError(f"column 'team': not {n} entries")
     recs = [dict(zip(FIELDS, row)) for row in zip(*(out[f] for f in FIELDS))]
-    for r in recs:
+    for i, r in enumerate(recs):
         r["instance"], r["replica"] = instance, replica
+        r[TEAM_FIELD] = None if team is None or team[i] is None else team_members(team[i])
     return recs
+
+
+# ---------------------------------------------------------------- format 3: team records
+# One call of a group's vmapped team program (team_requests.py) is one ``team`` record: the shared
+# inputs in the record's own fields (seq, t, x, dt, at, latency_us; agent: the members' names joined
+# by ","), and in the ``team`` column the members in the request's order, each as a single decision
+# record holds it, plus the group (the team program's agents, in its order), so that replay can
+# rebuild the same TeamFilter and recompute the whole team decision.
+def team_payload(group, members, latency_us: float) -> dict:
+    """A team record's ``team`` entry from ``members`` = ``[(agent, seq, u_des, reply), ...]`` (the
+    request's order): built by the deciding thread, bytes and tuples only (nothing of the replies is
+    held: a reply may be cached and sent again). The wire form::
+
+        {"group": [agents], "agents": [agents], "seq": [ints], "u_des": [lengths, f64 bytes],
+         "u": [lengths, f64 bytes], "values": [name indices, f64 bytes], "names": [[constraint names], ...],
+         "active": [[rows], ...], "status": [...], "fallback": [...], "intervening": [...], "latency_us": float}
+    """
+    index: dict[tuple, int] = {}
+    idx, ud, u, vals = [], [], [], []
+    for _, _, u_des, reply in members:
+        v = reply["values"]
+        idx.append(index.setdefault(tuple(v), len(index)))
+        ud.append(f64_bytes(u_des))
+        u.append(f64_bytes(reply["u"]))
+        vals.append(f64_bytes(list(v.values())))
+    replies = [m[3] for m in members]
+    return {"group": tuple(group), "agents": tuple(m[0] for m in members), "seq": tuple(m[1] for m in members),
+            "u_des": (tuple(len(b) // 8 for b in ud), b"".join(ud)), "u": (tuple(len(b) // 8 for b in u), b"".join(u)),
+            "values": (tuple(idx), b"".join(vals)), "names": tuple(map(list, index)),
+            "active": tuple(tuple(r["active"]) for r in replies), "status": tuple(r["status"] for r in replies),
+            "fallback": tuple(r["fallback"] for r in replies), "intervening": tuple(r["intervening"] for r in replies),
+            "latency_us": float(latency_us)}
+
+
+def put_team_records(record, members, req, latency_us: float) -> None:
+    """Hand one team record per team program call to ``record`` (the host's ``_record``): of
+    ``members`` (team_requests' checked members, the caller holding their locks) those a team
+    program decided (``.team``: the group's agents), grouped by group, in the request's order."""
+    parts: dict[tuple, list] = {}
+    for m in members:
+        if m.team is not None:
+            parts.setdefault(m.team, []).append(m)
+    order = {a: i for i, a in enumerate(req.entries)}
+    for group, part in parts.items():
+        part.sort(key=lambda m: order[m.name])
+        team = team_payload(group, [(m.name, m.seq, m.u_des, m.entry) for m in part], latency_us)
+        record(TEAM, OP_TEAM, ",".join(m.name for m in part), req.seq, req.t, req.x, None, req.dt, team)
+
+
+def team_members(payload: Any) -> dict:
+    """A team record's ``team`` entry as read: ``{"group": [...], "agents": [{member}, ...],
+    "latency_us"}``, each member a map of :data:`TEAM_MEMBER_FIELDS` (vectors as lists of floats);
+    ``{"error": why}`` for an entry that is not whole (cut short, lengths that disagree): replay
+    reports it at its record instead of recomputing it."""
+    try:
+        if not isinstance(payload, dict):
+            raise TypeError(f"a {type(payload).__name__}, not a map")
+        agents, group = payload["agents"], payload["group"]
+        if not isinstance(agents, list) or not agents or not all(isinstance(a, str) for a in agents):
+            raise ValueError("'agents' is not a list of agent names")
+        if not isinstance(group, list) or not all(isinstance(a, str) for a in group):
+            raise ValueError("'group' is not a list of agent names")
+        n = len(agents)
+        cols = {"agent": agents}
+        for f in ("seq", "active", "status", "fallback", "intervening"):
+            col = payload[f]
+            if not isinstance(col, list) or len(col) != n:
+                raise ValueError(f"'{f}' has {len(col) if isinstance(col, list) else type(col).__name__} entries "
+                                 f"for {n} agents")
+            cols[f] = col
+        cols["u_des"] = _split(*payload["u_des"], n, "team.u_des")
+        cols["u"] = _split(*payload["u"], n, "team.u")
+        idx, data = payload["values"]
+        names = payload["names"]
+        if not isinstance(idx, list) or len(idx) != n or any(type(i) is not int or not 0 <= i < len(names) for i in idx):
+            raise ValueError(f"'values': not {n} name indices into {len(names)} name sets")
+        flat = _split([len(names[i]) for i in idx], data, n, "team.values")
+        cols["values"] = [dict(zip(names[i], v, strict=True)) for i, v in zip(idx, flat)]
+        members = [dict(zip(TEAM_MEMBER_FIELDS, row)) for row in zip(*(cols[f] for f in TEAM_MEMBER_FIELDS))]
+        return {"group": group, "agents": members, "latency_us": payload.get("latency_us")}
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:
+        return {"error": f"a team record that is not whole ({type(exc).__name__}: {exc})"}
 
 
 class AuditFormatError(ValueError):
@@ -354,7 +452,7 @@ def read_log(path: str) -> LogFile:
             recs = _read_v1_block(blk, path, i)
         else:
             try:
-                recs = from_columns(blk, blk.get("instance"), blk.get("replica"))
+                recs = from_columns(blk, blk.get("instance"), blk.get("replica"), version)
             except (ValueError, IndexError, TypeError, KeyError) as exc:
                 raise AuditFormatError(f"{path}: frame {i} is not a block of audit records ({exc})") from None
         for rec in recs:
@@ -373,7 +471,7 @@ def _read_v1_block(blk: dict, path: str, i: int) -> list[dict]:
     out = []
     for arr in blk["records"]:
         try:
-            out.append(from_wire(arr, names, blk.get("instance"), blk.get("replica")))
+            out.append(dict(from_wire(arr, names, blk.get("instance"), blk.get("replica")), team=None))
         except (ValueError, IndexError, TypeError, struct.error) as exc:
             raise AuditFormatError(f"{path}: frame {i} holds a record that is not an audit record ({exc}): "
                                    f"{arr!r:.200}") from None

@@ -207,7 +207,7 @@ def columns(rows: list, records: range) -> dict:
             "values": [list(map(index.__getitem__, names)), values],
             "active": s["active"], "status": s["status"], "fallback": s["fallback"],
             "intervening": s["intervening"], "latency_us": s["latency_us"], "stale": s["stale"], "code": s["code"],
-            "message": s["message"]}  # the order of audit_format.columns: the same bytes
+            "message": s["message"], F.TEAM_FIELD: [None] * len(rows)}  # audit_format.columns' order: the same bytes
     return {"n": len(rows), "columns": cols, "names": [list(k) for k in index]}
 
 

@@ -107,6 +107,7 @@ class Run:
 
         self.host = ServiceHost(load_scenario(cfg.scenario, cfg.scenario_options), cfg)
         self.last_reply: dict[str, dict] = {}
+        self._teams = None  # the host's TeamRequests, built at the run's first team record
 
     def records(self):
         for f in self.files:
@@ -152,6 +153,9 @@ class Run:
         kind, agent = rec["kind"], rec.get("agent")
         rep["kinds"][kind] = rep["kinds"].get(kind, 0) + 1
         rt = self.host.agents.get(agent)
+        if kind == F.TEAM:  # its agent field names the members: each is looked up in _team
+            self._team(rec)
+            return
         if kind == F.RESET:
             if rt is not None:
                 rt.reset()
@@ -184,6 +188,44 @@ class Run:
                 self._compare(rec, {"code": got}, ("code",))
             else:
                 rep["not_recomputed"] += 1
+
+    def _team(self, rec: dict) -> None:
+        """A team record: the group's TeamFilter rebuilt (the host's own team code, compiled at the
+        run's first team record) and the whole team decision recomputed from the members' filter
+        states; each member compared as a single decision (a difference names the member)."""
+        team = rec.get(F.TEAM_FIELD)
+        if team is None or "error" in team:
+            self._diff(rec, "team", team and team.get("error") or "no team column", "not recomputed")
+            return
+        members, group = team["agents"], tuple(team["group"])
+        x = None if rec.get("x") is None else np.asarray(rec["x"], dtype=np.float64)
+        if x is None or rec.get("dt") is None or any(m["u_des"] is None for m in members):
+            self._diff(rec, "inputs", "x, u_des, dt", "missing in the record")
+            return
+        from rta_service.service import team_requests as TR
+
+        if self._teams is None:
+            self._teams = TR.TeamRequests(self.host)
+        teams = self._teams
+        got = teams._groups.get(members[0]["agent"])  # (key, the group's agents) here
+        if got is None or got[1] != group or any(teams._groups.get(m["agent"]) != got for m in members):
+            self._diff(rec, "group", list(group), None if got is None else list(got[1]))
+            return
+        key = got[0]
+        if key not in teams._teams:
+            teams.warmup(x, float(rec["dt"]))  # compiled now, as the service did on its thread
+        req = TR.TeamRequest(rec["seq"], rec["t"], x, float(rec["dt"]), {m["agent"]: None for m in members})
+        part = [TR._Member(m["agent"], self.host.agents[m["agent"]], m["seq"], np.asarray(m["u_des"], dtype=np.float64))
+                for m in members]
+        if not teams._decide_team(key, part, req):  # the service's own code: the same bits, or it refused
+            for m in members:
+                self._diff(dict(rec, agent=m["agent"], seq=m["seq"]), "team", "decided by the team program",
+                           "the team program refused (or was not built)")
+            return
+        for m, p in zip(members, part):
+            one = dict(rec, agent=m["agent"], seq=m["seq"], **{f: m[f] for f in COMPARED})
+            self._compare(one, p.entry, COMPARED)
+            self.last_reply[m["agent"]] = one
 
     def _decidable(self, rec: dict) -> bool:
         ok = rec.get("x") is not None and rec.get("u_des") is not None and rec.get("dt") is not None

@@ -29,9 +29,8 @@ its first use, with the other members' rows discarded and their filter state unt
 agent by its own filter (:meth:`ServiceHost.decide`). The team program is compiled on a thread at
 the group's first team request (seconds; no start-up cost for a service that gets none): until it
 is ready the group is decided agent by agent, with the same bits. The reply's ``vmapped`` says how
-many agents a team program decided. The team program gives each agent the bits its own
-filter gives (tested), so the audit log's per-agent ``decide`` records (op ``team``) are recomputed
-by replay like single decisions. Every command is checked: finite, of the control size and within
+many agents a team program decided; each call is one ``team`` audit record, which replay recomputes
+with the group's TeamFilter (docs/audit.md). Every command is checked: finite, of the control size and within
 the agent filter's bounds, else the agent gets the internal-error fail-safe (a team program's rows
 checked and decoded over the whole batch with numpy, not agent by agent). Agents' locks are taken
 in the host's agent order (one order for every team request; the other paths take one lock).
@@ -141,6 +140,7 @@ class _Member:
     nonfinite: str | None = None  # the message, when u_des is not finite (the fail-safe case)
     entry: dict | None = None  # what the reply says for this agent (once known)
     finite: bool = False  # its entry is a team program's decision whose u and values are all finite
+    team: tuple | None = None  # the group's agents when its team program decided this one (one team audit record)
 
 
 def _error_entry(code: str, message: str) -> dict:
@@ -259,6 +259,8 @@ class TeamRequests:
             lat = (time.perf_counter() - t0) * 1e6
             for m in todo:
                 self._finish(m, req, payload, now, lat)
+            if vmapped and self.host.audit.enabled:  # one team record per team program call (docs/audit.md)
+                AF.put_team_records(self.host._record, todo, req, lat)
         finally:
             for lock in reversed(held):
                 lock.release()
@@ -398,6 +400,7 @@ class TeamRequests:
         states = out[:, layout.state]
         for j, m in enumerate(part):
             reply = _reply(m.seq, decoded, j, layout.constraint_names)
+            m.team = names
             if ok[j]:
                 m.rt.rta._flat = states[j].copy()
                 m.entry, m.finite = reply, decoded.finite[j]
@@ -472,7 +475,8 @@ class TeamRequests:
         reply["latency_us"] = lat
         rt.latencies.append(lat)
         rt.last_reply = reply
-        host._record(AF.DECIDE, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, reply)
+        if m.team is None:  # a team program's decisions: the group's one team record (AF.put_team_records)
+            host._record(AF.DECIDE, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, reply)
 
 
 def _reply(seq: int, d: Any, j: int, names: tuple[str, ...]) -> dict:
