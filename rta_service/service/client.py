@@ -87,9 +87,13 @@ class FilterReply:
 
     @classmethod
     def from_message(cls, obj: dict, attachment: bytes | None = None) -> "FilterReply":
-        obj = P.parse_reply(obj)
-        replica, term = _decider(attachment)
-        return cls(int(obj["seq"]), np.asarray(obj["u"], dtype=np.float64), bool(obj["intervening"]),
+        return cls._checked(P.parse_reply(obj), *_decider(attachment))
+
+    @classmethod
+    def _checked(cls, obj: dict, replica: str | None, term: int | None) -> "FilterReply":
+        """From a message :func:`protocol.parse_reply` has accepted (a team reply's entries share one
+        attachment: it is read once, not per agent)."""
+        return cls(int(obj["seq"]), np.array(obj["u"], dtype=np.float64), bool(obj["intervening"]),
                    tuple(obj["active"]), dict(obj["values"]), str(obj["status"]), obj["fallback"],
                    float(obj["latency_us"]), obj, replica, term)
 
@@ -106,6 +110,24 @@ class TeamReply:
     raw: dict
     replica: str | None = None
     term: int | None = None
+
+
+class PendingTeamReply:
+    """A team request in flight (:meth:`RTAClient.filter_team_send`); ``result()`` waits for its reply
+    (the client's retries and errors as :meth:`RTAClient.filter_team`) and checks it. Read once."""
+
+    def __init__(self, client: "RTAClient", key: str, payload: bytes, agents: list[str], timeout: float,
+                 encoding: Any, replies: Any):
+        self._client, self._key, self._payload, self.agents = client, key, payload, agents
+        self._timeout, self._encoding, self._replies = timeout, encoding, replies
+
+    def result(self) -> TeamReply:
+        replies, self._replies = self._replies, None
+        if replies is None:
+            raise RuntimeError("this team request's result() was already read")
+        c = self._client
+        out, enc, att = c._query(self._key, self._payload, self._timeout, self._encoding, sent=replies)
+        return c._team_reply(out, enc, att, self.agents)
 
 
 def _decider(attachment: bytes | None) -> tuple[str | None, int | None]:
@@ -230,21 +252,25 @@ class RTAClient:
         return self._alive.is_set()
 
     # ------------------------------------------------------------------ queries
-    def _query(self, key: str, payload: bytes | None, timeout: float, encoding=None) -> tuple[bytes, Any, bytes | None]:
+    def _query(self, key: str, payload: bytes | None, timeout: float, encoding=None,
+               sent: Any = None) -> tuple[bytes, Any, bytes | None]:
         """The first OK reply's (payload, encoding, attachment), with ``retries`` more attempts on a timeout or an
-        empty reply set; raises RTARequestError, RTATimeout or RTAUnavailable, never returns nothing."""
+        empty reply set; raises RTARequestError, RTATimeout or RTAUnavailable, never returns nothing.
+        ``sent``: the reply handler of the first attempt, already sent (:meth:`_send`)."""
         last_exc: RTAError | None = None
         for attempt in range(1 + self.retries):
             if attempt and isinstance(last_exc, RTAUnavailable):
                 time.sleep(min(0.05, timeout))  # a moment for another replica's declarations to arrive
             try:
-                return self._query_once(key, payload, timeout, encoding)
+                replies = sent if attempt == 0 and sent is not None else self._send(key, payload, timeout, encoding)
+                return self._collect(key, replies, timeout)
             except (RTATimeout, RTAUnavailable) as exc:
                 last_exc = exc
         assert last_exc is not None
         raise last_exc
 
-    def _query_once(self, key: str, payload: bytes | None, timeout: float, encoding=None) -> tuple[bytes, Any, bytes | None]:
+    def _send(self, key: str, payload: bytes | None, timeout: float, encoding=None) -> Any:
+        """Send the query now; returns its reply handler (Zenoh's FIFO channel, read by :meth:`_collect`)."""
         # consolidation NONE: each reply as it arrives. Zenoh's default for a plain key waits for
         # every queryable that was sent the query to answer or time out, so one stopped replica
         # behind a router held every answer of the live one to the full timeout (2 Hz at 0.5 s).
@@ -252,9 +278,12 @@ class RTAClient:
         if payload is not None:
             kwargs["payload"] = payload
             kwargs["encoding"] = encoding or self._zenc
+        return self.session.get(key, **kwargs)
+
+    def _collect(self, key: str, replies: Any, timeout: float) -> tuple[bytes, Any, bytes | None]:
         service_err: tuple[str, str] | None = None
         transport_err: str | None = None
-        for reply in self.session.get(key, **kwargs):
+        for reply in replies:
             ok = reply.ok
             if ok is not None:  # the first OK decides; leaving the loop drops the other replies
                 return ok.payload.to_bytes(), ok.encoding, _attachment(ok)
@@ -304,6 +333,16 @@ class RTAClient:
         """One team request: ``u_des`` agent -> desired command, one full state ``x`` for all. ``seq``
         defaults to one past the highest of the agents' counters (each agent's seq rules are its own),
         ``seqs`` gives an agent its own; ``t`` defaults to wall time."""
+        return self.filter_team_send(u_des, x, dt, t, seq, seqs, timeout).result()
+
+    def filter_team_send(self, u_des: dict, x, dt: float, t: float | None = None, seq: int | None = None,
+                         seqs: dict | None = None, timeout: float | None = None) -> "PendingTeamReply":
+        """:meth:`filter_team` without waiting: the request is sent now and its reply read (and checked,
+        as :meth:`filter_team` checks it) by ``.result()`` of what it returns. Several may be in flight,
+        so encoding the next request and reading the last reply overlap the service's work on it. The
+        service decides each agent's requests in the order it receives them (one session, one link:
+        the order they were sent); one it receives after a later seq of the same agent is that agent's
+        ``seq_regression`` error, never a silent drop."""
         if seq is None:
             seq = max(self._seq.get(a, -1) for a in u_des) + 1
         seqs = dict(seqs or {})
@@ -312,20 +351,30 @@ class RTAClient:
         t = time.time() if t is None else float(t)
         msg = team_request(int(seq), t, x, u_des, dt, seqs)
         body = P.dumps(msg, self.encoding)
-        return self.filter_team_raw(body, list(u_des), timeout=timeout)
+        return self.filter_team_raw_send(body, list(u_des), timeout=timeout)
 
     def filter_team_raw(self, payload: bytes, agents: list[str], timeout: float | None = None, encoding=None) -> TeamReply:
         """Send a pre-encoded team request body; ``agents``: those the reply must answer (fail closed)."""
-        out, enc, att = self._query(self.keys.team_filter, payload, self.timeout if timeout is None else timeout, encoding)
+        return self.filter_team_raw_send(payload, agents, timeout, encoding).result()
+
+    def filter_team_raw_send(self, payload: bytes, agents: list[str], timeout: float | None = None,
+                             encoding=None) -> "PendingTeamReply":
+        """:meth:`filter_team_raw` without waiting (see :meth:`filter_team_send`)."""
+        timeout = self.timeout if timeout is None else timeout
+        key = self.keys.team_filter
+        return PendingTeamReply(self, key, payload, list(agents), timeout, encoding,
+                                self._send(key, payload, timeout, encoding))
+
+    def _team_reply(self, out: bytes, enc: Any, att: bytes | None, agents: list[str]) -> TeamReply:
         obj = self._decode(out, enc)
-        entries = parse_team_reply(obj, agents, check_replies=False)  # each reply: FilterReply.from_message checks it
+        entries = parse_team_reply(obj, agents)  # every entry checked as parse_reply does (fail closed)
         replica, term = _decider(att)
         replies, errors = {}, {}
         for a, e in entries.items():
             if "error" in e:
                 errors[a] = RTARequestError(e["error"], str(e.get("message", "")))
             else:
-                replies[a] = FilterReply.from_message(e, att)
+                replies[a] = FilterReply._checked(e, replica, term)
         return TeamReply(int(obj["seq"]), replies, errors, int(obj.get("vmapped", 0)), float(obj.get("latency_us", 0.0)),
                          obj, replica, term)
 

@@ -557,25 +557,38 @@ def fail_safe_reply(seq: int, u, reason: str, latency_us: float = 0.0, stale: li
     return reply
 
 
+_REPLY_FIELD_SET = frozenset(REPLY_FIELDS)
+_FLOAT_TYPE = frozenset((float,))  # exact: an int (maybe beyond float64) takes get_vector's check
+_STR_TYPE = frozenset((str,))
+_VALUE_TYPES = frozenset((float, int, type(None)))  # a constraint value's usual exact types (bool is not one)
+
+
 def parse_reply(obj: Any) -> dict:
     """Validate a reply or ``safe`` message (client side) before anything of it is used; raises
     ProtocolError. Fail closed: a command ``u`` that is not a list of finite numbers (a non-finite
     entry, a strict-JSON ``null``, a string) is refused, never handed on to be applied."""
     check_version(obj)
-    for f in REPLY_FIELDS:
-        if f not in obj:
-            raise ProtocolError(E_MISSING, f"reply lacks field {f!r}")
+    if not _REPLY_FIELD_SET.issubset(obj.keys()):  # one C-level pass; the loop names the first missing
+        for f in REPLY_FIELDS:
+            if f not in obj:
+                raise ProtocolError(E_MISSING, f"reply lacks field {f!r}")
     get_int(obj, "seq")
     u = obj["u"]
     if not isinstance(u, list) or not u:
         raise ProtocolError(E_TYPE, f"reply field 'u' must be a non-empty array of numbers, got {show(u)}")
-    get_vector(obj, "u", len(u))  # every entry a finite number
+    # the usual command (plain floats, a finite sum: every entry finite) in one C-level pass;
+    # anything else (an int, a NaN, a sum that overflows) by get_vector's full check
+    if not (_FLOAT_TYPE.issuperset(map(type, u)) and math.isfinite(sum(u))):
+        get_vector(obj, "u", len(u))  # every entry a finite number
     if type(obj["intervening"]) is not bool:
         raise ProtocolError(E_TYPE, f"reply field 'intervening' must be true or false, got {show(obj['intervening'])}")
-    if not isinstance(obj["active"], list) or not all(isinstance(a, str) for a in obj["active"]):
-        raise ProtocolError(E_TYPE, f"reply field 'active' must be an array of names, got {show(obj['active'])}")
+    active = obj["active"]
+    if not isinstance(active, list) or not (_STR_TYPE.issuperset(map(type, active))
+                                            or all(isinstance(a, str) for a in active)):
+        raise ProtocolError(E_TYPE, f"reply field 'active' must be an array of names, got {show(active)}")
     values = obj["values"]  # constraint values may be non-finite (or null, in strict JSON)
-    if not isinstance(values, dict) or not all(v is None or _is_number(v) for v in values.values()):
+    if not isinstance(values, dict) or not (_VALUE_TYPES.issuperset(map(type, values.values()))
+                                            or all(v is None or _is_number(v) for v in values.values())):
         raise ProtocolError(E_TYPE, f"reply field 'values' must map names to numbers, got {show(values)}")
     if not isinstance(obj["status"], str) or not (obj["fallback"] is None or isinstance(obj["fallback"], str)):
         raise ProtocolError(E_TYPE, "reply fields 'status' (a name) and 'fallback' (a name or null) have wrong types")
