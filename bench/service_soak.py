@@ -280,7 +280,7 @@ def _percentiles(ms: np.ndarray) -> dict:
     return {"p50": round(float(p50), 3), "p90": round(float(p90), 3), "p99": round(float(p99), 3), "max": round(float(ms.max()), 3)}
 
 
-def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: float, options, seq0: int,
+def phase(queriers: list, zenoh, pid: int, agents: list[str], rate: float, seconds: float, options, seq0: int,
           abort: threading.Event, bounds: list[tuple[list, list]]) -> dict:
     """One open-loop phase at ``rate`` Hz per agent; the report of it. Sending stops at ``seconds`` (or
     at ``abort``) even when the sender fell behind: what it could not send is ``unsent`` (a client limit)."""
@@ -295,8 +295,6 @@ def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: flo
     out = ReplyCheck(n, keys, seq0, options.encoding, bounds)
     templates = [RequestTemplate(x0, options.u_des, sc.dt, options.encoding) for _ in agents]
     templates[0].check(seq0, 0.01 * seq0)
-    none = zenoh.ConsolidationMode.NONE
-    queriers = [session.declare_querier(k, consolidation=none, timeout=options.timeout) for k in keys]
     enc = zenoh.Encoding("application/msgpack" if options.encoding == "msgpack" else "application/json")
     callback = zenoh.handlers.Callback(out.on_reply, indirect=False)  # on Zenoh's thread: no thread hop
     rss, stop_rss = [], threading.Event()
@@ -341,8 +339,6 @@ def phase(session, zenoh, pid: int, agents: list[str], rate: float, seconds: flo
     stop_rss.set()
     sampler.join(5)
     cpu1, client_cpu1, client_threads1 = thread_cpu_s(pid), time.process_time(), thread_cpu_s(os.getpid())
-    for q in queriers:
-        q.undeclare()
     ok = out.answered[:sent] == out.answered[:sent]  # not NaN: an OK reply that passed every check
     rtt_ms = (out.answered[:sent][ok] - out.sent[:sent][ok]) * 1e3
     late_ms = options.late_ms if options.late_ms is not None else 1e3 / rate
@@ -415,7 +411,9 @@ def run(options) -> dict:
         svc.wait_ready()
         # the client's session: the service's own Zenoh settings (the same --zenoh-extra: some, e.g.
         # lowlatency, must match on both ends), listening on nothing
-        settings = ZenohSettings(mode="peer", listen=[], connect=[svc.endpoint], extra=dict(options.zenoh_extra or {}))
+        # (listen/endpoints []: an empty ``listen`` is Zenoh's default, a random port the service would link back to)
+        settings = ZenohSettings(mode="peer", listen=[], connect=[svc.endpoint],
+                                 extra={"listen/endpoints": [], **(options.zenoh_extra or {})})
         session = zenoh.open(zenoh_config(settings))
         with RTAClient(session=session, service=SERVICE, timeout=options.timeout) as c:
             c.wait_ready(60.0)
@@ -424,12 +422,17 @@ def run(options) -> dict:
             x0 = make_scenario(options.agents).initial_state()
             for a in agents:  # warm: every agent's path once, answered
                 c.filter(a, x0, U_DES, 0.05, t=0.0, seq=0)
+            # one querier per agent for every phase, declared before any is measured: each costs the
+            # service ~0.2 MB once (Zenoh's interest state), which would otherwise look like growth
+            queriers = [session.declare_querier(f"rta/{SERVICE}/{a}/filter", consolidation=zenoh.ConsolidationMode.NONE,
+                                                timeout=options.timeout) for a in agents]
             layout = c.status()["layout"]["agents"]  # each agent's control bounds: what every reply is checked against
             bounds = [control_bounds(layout[a]) for a in agents]
+            time.sleep(1.0)  # the declarations settle in the service
             rates = [float(r) for r in options.ramp.split(",")] if options.ramp else [options.rate]
             phases, seq0, limit = [], 1, None
             for rate in rates:
-                p = phase(c.session, zenoh, svc.p.pid, agents, rate, options.seconds, options, seq0, abort, bounds)
+                p = phase(queriers, zenoh, svc.p.pid, agents, rate, options.seconds, options, seq0, abort, bounds)
                 st = c.status()  # the host's own time per decision (handle_filter), and the audit's state
                 p["service_latency_us"] = st["counters"][agents[0]]["latency_us"]
                 p["audit"] = {k: st["audit"].get(k) for k in ("enabled", "records_written", "dropped", "pending")}
