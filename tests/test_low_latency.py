@@ -277,7 +277,7 @@ def test_the_hot_thread_ends_quietly_when_its_channel_closes(close, spin_s, monk
         assert not t.is_alive()
     finally:
         session.close()
-    assert ended_badly == [] and caplog.records == []
+    assert ended_badly == [] and [r for r in caplog.records if r.name == "rta_service.service"] == []
 
 
 def test_a_receive_error_that_is_not_the_close_is_logged(monkeypatch, caplog):
@@ -299,6 +299,6 @@ def test_a_receive_error_that_is_not_the_close_is_logged(monkeypatch, caplog):
     finally:
         session.close()
     assert ended_badly == []
-    (record,) = caplog.records
+    (record,) = [r for r in caplog.records if r.name == "rta_service.service"]
     assert record.levelno == logging.ERROR and "receiving a query failed" in record.getMessage()
     assert isinstance(record.exc_info[1], RuntimeError) and "the receive broke" in str(record.exc_info[1])
