@@ -108,6 +108,63 @@ def _stamped_bridge_decide(self, sp, t_in):
         d.stamps[d.last_seq]["out"] = clock()
 
 
+def _warm_spin_offboard_loop(lead: float):
+    """Experiment: Bridge._offboard_loop that, ``lead`` s before the next setpoint is expected (the last
+    one's arrival + the mean of the last intervals), runs the decision's pure steps on the last setpoint
+    (parse, desired acceleration, the desired's JSON) and then busy-polls its socket up to 2 leads."""
+    from rta_mavlink import setpoints as S
+
+    def loop(self):
+        next_tick = time.monotonic() + self.period
+        last_at, interval, warm_at, last_raw = None, None, None, None
+        while not self._stop.is_set():
+            now = time.monotonic()
+            msg = None
+            if warm_at is not None and now >= warm_at and last_raw is not None:
+                warm_at = None
+                try:
+                    x = self.state.fresh_state()
+                    if x is not None:
+                        sp = S.parse(S.addressed(last_raw, self.state.system, self.state.foreign > 0), x[:3],
+                                     self.state.fresh_yaw(), self.state.home, self.options.limits)
+                        u, _ = self._desired(sp, x)
+                        self.decider._dumps({"v": 1, "seq": 0, "t": 0.0, "u_des": [float(e) for e in u], "dt": 0.02})
+                except Exception:  # noqa: BLE001
+                    pass
+                end = time.monotonic() + 2 * lead
+                while msg is None and time.monotonic() < end:
+                    msg = self.offboard.conn.recv_msg()
+                    if msg is not None and msg.get_type() == "BAD_DATA":
+                        msg = None
+            if msg is None:
+                until = next_tick if warm_at is None else min(next_tick, warm_at)
+                msg = self.offboard.recv(max(0.0, until - time.monotonic()))
+            if msg is not None:
+                if self.options.filter_setpoints and msg.get_type() in S.FILTERED_TYPES:
+                    t = time.monotonic()
+                    if last_at is not None:
+                        d = t - last_at
+                        interval = d if interval is None else 0.9 * interval + 0.1 * d
+                    last_at, last_raw = t, msg
+                    self._on_setpoint(msg, clock())
+                    if interval is not None and 4 * lead < interval < 1.0:
+                        warm_at = last_at + interval - lead
+                elif self.autopilot.forward(msg):
+                    self.counters.forwarded["offboard->autopilot"] += 1
+            now = time.monotonic()
+            if now >= next_tick:
+                self._tick(now)
+                next_tick = now + self.period
+
+    return loop
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) the process ``pid`` has used (Linux /proc)."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=2)
@@ -115,9 +172,19 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=50.0)
     ap.add_argument("--hot-streams-us", type=int, default=0,
                     help="experiment: the service's stream samples on one thread that busy-polls this long (µs)")
+    ap.add_argument("--prewarm-us", type=int, default=0,
+                    help="experiment: the service warms the filter this long before each expected desired (µs)")
+    ap.add_argument("--warm-spin-us", type=int, default=0,
+                    help="experiment: the hot stream thread warms the filter this long before each expected desired "
+                         "and busy-polls for it (µs)")
+    ap.add_argument("--bridge-warm-us", type=int, default=0,
+                    help="experiment: the bridge's offboard thread warms its decision path this long before each "
+                         "expected setpoint and busy-polls its socket (µs)")
     ap.add_argument("--unix", action="store_true", help="the service listens on a unix socket (unixsock-stream)")
     args = ap.parse_args(argv)
     Bridge._decide = _stamped_bridge_decide
+    if args.bridge_warm_us:
+        Bridge._offboard_loop = _warm_spin_offboard_loop(args.bridge_warm_us * 1e-6)
     with tempfile.TemporaryDirectory(prefix="rta-bridge-profile-") as tmp:
         cfg, out = os.path.join(tmp, "svc.toml"), os.path.join(tmp, "service_stamps.json")
         with open(cfg, "w") as fh:
@@ -127,19 +194,26 @@ def main(argv=None) -> int:
         cmd = [sys.executable, os.path.join(HERE, "bridge_profile_service.py"), out,
                "serve", "--config", cfg, "--listen", endpoint]
         extra = {"RTA_PROFILE_HOT_STREAMS": str(args.hot_streams_us)} if args.hot_streams_us else {}
+        if args.warm_spin_us:
+            extra["RTA_PROFILE_WARM_SPIN_US"] = str(args.warm_spin_us)
+        if args.prewarm_us:
+            extra["RTA_PROFILE_PREWARM_US"] = str(args.prewarm_us)
         service = ChildProcess(cmd, err_path=os.path.join(tmp, "service.err"), env=python_env(extra))
         bridge_stamps: dict[int, dict] = {}
         e2e = []
         try:
             service.wait_ready("READY", 300)
+            cpu0, wall0 = _cpu_s(service.pid), time.monotonic()
             for r in range(args.rounds):
                 res = BL.run_round(True, endpoint, args.count, args.rate, r * args.count, make_decider=StampedDecider)
                 bridge_stamps.update({(r, k): v for k, v in res["decider"].stamps.items()})
                 e2e.append(res["lat_ms"])
+            service_cores = (_cpu_s(service.pid) - cpu0) / (time.monotonic() - wall0)
         finally:
             service.stop()
         with open(out) as fh:
             service_stamps = {int(k): v for k, v in json.load(fh).items()}
+        prewarm = service_stamps.pop(-1, None)
     # a bridge's seq restarts each round (a reset); the service's records of one seq are the last round's
     last_round = args.rounds - 1
     rows = []
@@ -162,6 +236,9 @@ def main(argv=None) -> int:
               "sum_of_sequential_p50s_ms": float(sum(np.percentile([(row[z] - row[a]) * 1e3 for row in rows], 50)
                                                      for a, z in zip(sequential, sequential[1:]))),
               "end_to_end_p50_ms": float(np.percentile(np.concatenate(e2e), 50)),
+              "service_cpu_cores": round(service_cores, 3),  # rounds included the bridge's start-up and the 0.5 s settle
+              "bridge_warm_us": args.bridge_warm_us, "warm_spin_us": args.warm_spin_us,
+              "prewarm": None if prewarm is None else {k: prewarm[k] for k in ("lead", "warmed", "skipped", "failed")},
               "inside_service_latency_us_p50": float(np.percentile([row["s.latency_us"] for row in rows], 50)),
               "loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
     print(json.dumps(result, indent=2))
