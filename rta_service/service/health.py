@@ -4,7 +4,8 @@ The container health check (docker/Dockerfile, compose.yaml). It opens its own Z
 (the same ``[zenoh]`` settings and ``--zenoh-config`` file a client of the deployment uses: TLS,
 user/password), waits for the liveliness token ``rta/<svc>/alive``, queries ``rta/<svc>/status``
 with target ALL and takes every reply. It fails closed: no token, no reply, a reply that is not
-protocol version 1 or serves no agent, or (with ``--zid``) no reply from *that* instance, is
+protocol version 1 or serves no agent, one whose ``replica.healthy`` is false (it cannot decide:
+its deciding thread gave up, docs/operations.md), or (with ``--zid``) no reply from *that* instance, is
 unhealthy. ``--zid`` matters behind a router: two replicas share the key, so a status reply from
 the other one must not make a dead replica look healthy; each replica gets its own Zenoh id
 (``id`` in its json5 file) and its health check names it.
@@ -55,6 +56,7 @@ def check(options: HealthOptions) -> dict:
             client.close()
     finally:
         session.close()
+    broken = []
     for status in replies:
         instance = status.get("instance") or {}
         if options.zid is not None and instance.get("zid") != options.zid:
@@ -62,7 +64,13 @@ def check(options: HealthOptions) -> dict:
         if status.get("protocol_version") != 1 or not status.get("agents"):
             raise Unhealthy(f"status reply of {instance.get('zid')!r} is not a serving v1 service: "
                             f"protocol_version={status.get('protocol_version')!r}, agents={status.get('agents')!r}")
+        replica = status.get("replica") or {}
+        if replica.get("healthy") is False:  # it cannot decide (its deciding thread gave up); another replica may
+            broken.append(f"{instance.get('zid')!r} reports healthy: false ({replica.get('decide_error')})")
+            continue
         return status
+    if broken:
+        raise Unhealthy("no replica that can decide: " + "; ".join(broken))
     seen = [(s.get("instance") or {}).get("zid") for s in replies]
     raise Unhealthy(f"no status reply from instance {options.zid!r} (replies from {seen})")
 

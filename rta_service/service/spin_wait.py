@@ -14,12 +14,23 @@ and ``try_recv`` gives the GIL back on every turn without a system call, so the 
 threads still run while this one polls. After each query it polls for up to ``spin_s`` and then
 blocks in ``recv``: a steady loop whose period is shorter than ``spin_s`` keeps one CPU busy; an
 idle service blocks again ``spin_s`` after its last query (no CPU while idle).
+
+Every filter and team query of the service is decided on that one thread, so its end would be
+fail-silent: the token, the status and the streams stay up while no filter query is answered.
+:class:`HotDecider` therefore supervises it: a thread that ends by anything but the transport's own
+close (a receive error, an exception out of a handler, the channel closed while the service runs)
+gets a newly declared queryable and starts again, at most :data:`RESTARTS` times within
+:data:`RESTART_WINDOW_S` (a log line each); past that it gives up (``give_up``: the transport
+leaves the replica election, withdrawing its tokens, so a standby takes over) and reports itself
+unhealthy in the status (docs/operations.md, "When the deciding thread fails").
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from collections import deque
 from typing import Any, Callable
 
 log = logging.getLogger("rta_service.service")
@@ -28,6 +39,11 @@ log = logging.getLogger("rta_service.service")
 # its channel is closed and drained: its queryable undeclared, or its session closed (the channel
 # library's "disconnected" error; tests/test_low_latency.py pins it to the installed zenoh)
 CLOSED_MESSAGE = "channel is empty and closed"
+# How often the deciding thread is restarted within RESTART_WINDOW_S before the replica gives up: a
+# transient receive error is ridden over; one that comes back at once (a broken session) is not
+# retried for ever, and the replica hands over to a standby
+RESTARTS = 3
+RESTART_WINDOW_S = 60.0
 
 
 def channel_closed(exc: BaseException) -> bool:
@@ -35,13 +51,14 @@ def channel_closed(exc: BaseException) -> bool:
     return str(exc) == CLOSED_MESSAGE
 
 
-def serve_hot(queryable: Any, handle: Callable[[Any], None], spin_s: float) -> None:
+def serve_hot(queryable: Any, handle: Callable[[Any], None], spin_s: float) -> BaseException | None:
     """Hand every query of ``queryable`` (a FIFO-channel one) to ``handle``, in arrival order,
-    busy-polling for up to ``spin_s`` after each before blocking; returns once the queryable is
+    busy-polling for up to ``spin_s`` after each before blocking. Returns None once the queryable is
     undeclared or its session closed (its channel closed: quietly, whether the thread was spinning
-    or blocked). Any other receive error is logged and ends the thread (receiving is then broken:
-    going on would log it at every turn). ``handle`` catches everything itself (no exception leaves
-    a Zenoh callback), so one bad query never ends the thread."""
+    or blocked); any other receive error is logged and returned (receiving is then broken: going on
+    would log it at every turn; :class:`HotDecider` restarts it). ``handle`` catches everything
+    itself (no exception leaves a Zenoh callback), so one bad query never ends the loop; what still
+    escapes it (a pyo3 panic is a BaseException) ends the loop as a receive error does."""
     # the handler's own methods, not the queryable's: a recv on the queryable holds it borrowed, so
     # undeclaring it from another thread would fail ("Already borrowed") and the channel stay open
     channel = queryable.handler
@@ -55,11 +72,11 @@ def serve_hot(queryable: Any, handle: Callable[[Any], None], spin_s: float) -> N
                     query = try_recv()  # no system call; the GIL goes and comes back
                 if query is None:
                     query = recv()  # blocks (without the GIL) until a query or the close
-        except Exception as exc:  # noqa: BLE001 - zenoh.ZError, whose closed case is the normal end
-            if not channel_closed(exc):
-                log.exception("hot filter thread: receiving a query failed; the thread ends, so this "
-                              "service answers no filter query until it is restarted")
-            return
+        except BaseException as exc:  # noqa: BLE001 - zenoh.ZError, whose closed case is the normal end
+            if channel_closed(exc):
+                return None
+            log.error("hot filter thread: receiving a query failed", exc_info=exc)
+            return exc
         try:
             handle(query)
         except Exception:  # noqa: BLE001 - the handlers catch their own; this is the last guard
@@ -67,3 +84,73 @@ def serve_hot(queryable: Any, handle: Callable[[Any], None], spin_s: float) -> N
         # dropped now, not at the next query: Zenoh sends the query's final reply (the client's get
         # returns) only once the last reference to it is gone
         del query
+
+
+class HotDecider:
+    """The deciding thread's loop under supervision (the ``rta-decide`` thread's target: :meth:`run`).
+
+    ``redeclare(old)`` undeclares the ``old`` queryable and declares a new FIFO one (None: the
+    transport is closing); ``closing()`` says whether the transport is closing (a closed channel is
+    then the normal end); ``give_up(error)`` is called once, on this thread, when the restarts are
+    spent (or a new queryable cannot be declared). :meth:`describe` is the status' view.
+    """
+
+    def __init__(self, redeclare: Callable[[Any], Any], handle: Callable[[Any], None], spin_s: float, *,
+                 closing: Callable[[], bool], give_up: Callable[[BaseException], None],
+                 restarts: int = RESTARTS, window_s: float = RESTART_WINDOW_S, clock: Callable[[], float] = time.monotonic):
+        self.redeclare, self.handle, self.spin_s = redeclare, handle, float(spin_s)
+        self.closing, self.give_up = closing, give_up
+        self.max_restarts, self.window_s, self.clock = int(restarts), float(window_s), clock
+        self._recent: deque = deque()  # the times of the restarts within the window
+        self._lock = threading.Lock()
+        self.restarts = 0  # over the thread's life
+        self.last_error: str | None = None
+        self.healthy = True
+
+    def run(self, queryable: Any) -> None:
+        while True:
+            try:
+                error = serve_hot(queryable, self.handle, self.spin_s)
+            except BaseException as exc:  # noqa: BLE001 - what serve_hot let through (a handler's panic)
+                log.error("hot filter thread: ended by an exception", exc_info=exc)
+                error = exc
+            if self.closing():
+                return
+            if error is None:  # closed, but not by us: no query would be received again
+                error = RuntimeError("the filter queryable's channel closed while the service was running")
+                log.error("hot filter thread: %s", error)
+            if not self._may_restart(error):
+                return self._fail(error, f"{self.max_restarts} restarts within {self.window_s:g} s are spent")
+            log.warning("hot filter thread: restarting with a new queryable (restart %d, %d within %g s allowed)",
+                        self.restarts, self.max_restarts, self.window_s)
+            try:
+                queryable = self.redeclare(queryable)
+            except BaseException as exc:  # noqa: BLE001 - the session cannot declare: nothing to restart on
+                log.error("hot filter thread: declaring a new queryable failed", exc_info=exc)
+                return self._fail(exc, "no new queryable could be declared")
+            if queryable is None:  # the transport began closing meanwhile
+                return
+
+    def _may_restart(self, error: BaseException) -> bool:
+        now = self.clock()
+        with self._lock:
+            self.last_error = f"{type(error).__name__}: {error}"
+            while self._recent and now - self._recent[0] > self.window_s:
+                self._recent.popleft()
+            if len(self._recent) >= self.max_restarts:
+                return False
+            self._recent.append(now)
+            self.restarts += 1
+            return True
+
+    def _fail(self, error: BaseException, why: str) -> None:
+        with self._lock:
+            self.healthy = False
+        log.error("hot filter thread: gives up (%s); this replica decides no filter query any more: it leaves "
+                  "the replica election (a standby takes over) and its status reports healthy: false", why)
+        self.give_up(error)
+
+    def describe(self) -> dict:
+        """The status' fields: ``healthy``, ``decide_restarts``, ``decide_error``."""
+        with self._lock:
+            return {"healthy": self.healthy, "decide_restarts": self.restarts, "decide_error": self.last_error}

@@ -35,6 +35,10 @@ Threads: the filter and team queries are decided on zenoh-python's callback thre
 between queries; with ``[service] spin_us`` (the low-latency option, docs/configuration.md) on one
 thread of ours, ``rta-decide``, that busy-polls for the next query for up to ``spin_us`` before it
 blocks (:mod:`~rta_service.service.spin_wait`). The stream samples have their own worker either way.
+That thread is supervised (:class:`~rta_service.service.spin_wait.HotDecider`): ended by anything
+but our close, it is restarted on a newly declared queryable a bounded number of times; then the
+replica leaves the election (its tokens go, a standby takes over) and its status' ``replica.healthy``
+is false (docs/operations.md, "When the deciding thread fails").
 """
 
 from __future__ import annotations
@@ -53,7 +57,7 @@ from rta_service.service.config import ZenohSettings, zenoh_config
 from rta_service.service.host import ServiceHost
 from rta_service.service.keyexpr import ANY_AGENT, ServiceKeys, agent_of, is_team, is_wildcard, reset_agents
 from rta_service.service.replica import SETTLE_S, ReplicaElection
-from rta_service.service.spin_wait import serve_hot
+from rta_service.service.spin_wait import HotDecider
 
 log = logging.getLogger("rta_service.service")
 
@@ -113,6 +117,12 @@ class ZenohTransport:
         self._leading = False
         self._attachment: bytes | None = None  # {"zid", "term"} of this leader, on every reply it sends
         self._alive_token = None
+        # spin_us: the supervised deciding thread, its current queryable, and the lock that orders its
+        # redeclaring against our close and its giving up against the election's start
+        self._hot: HotDecider | None = None
+        self._hot_queryable = None
+        self._hot_lock = threading.Lock()
+        self._hot_closing = False
 
     # ------------------------------------------------------------------ Outlet
     def publish_safe(self, agent: str, body: bytes, encoding: str) -> bool:
@@ -130,7 +140,12 @@ class ZenohTransport:
         return None if self.session is None else str(self.session.zid())
 
     def replica(self) -> dict | None:
-        return None if self._election is None else self._election.describe()
+        if self._election is None:
+            return None
+        out = self._election.describe()
+        out.update(self._hot.describe() if self._hot is not None else
+                   {"healthy": True, "decide_restarts": 0, "decide_error": None})
+        return out
 
     # ------------------------------------------------------------------ election (its own thread)
     def _promote(self, term: int) -> None:
@@ -269,9 +284,12 @@ class ZenohTransport:
             stack.callback(_quietly(entity.undeclare))
         self.host.start()
         # the election last: a leader's token means every declaration above is in place
-        self._election = ReplicaElection(s, keys, self._promote, self._demote, settle_s=self.settle_s)
+        with self._hot_lock:  # a deciding thread that gave up meanwhile finds it (and stops it) or not
+            self._election = ReplicaElection(s, keys, self._promote, self._demote, settle_s=self.settle_s)
         stack.callback(self._election.stop)
         self._election.start()
+        if self._hot is not None and not self._hot.healthy:  # it gave up before the election was there
+            self._election.stop()
         return self
 
     def _declare_filter_queries(self, s) -> tuple:
@@ -282,12 +300,45 @@ class ZenohTransport:
         if self.spin_s <= 0:
             return (s.declare_queryable(self.keys.filter(ANY_AGENT), self._on_filter),
                     s.declare_queryable(self.keys.team_filter, self._on_team_filter))
-        queryable = s.declare_queryable(self.keys.filter(ANY_AGENT), zenoh.handlers.FifoChannel(HOT_QUEUE))
-        hot = threading.Thread(target=serve_hot, args=(queryable, self._on_any_filter, self.spin_s),
-                               name="rta-decide", daemon=True)
+        self._hot_queryable = queryable = self._declare_hot(s)
+        self._hot = HotDecider(self._redeclare_hot, self._on_any_filter, self.spin_s,
+                               closing=lambda: self._hot_closing, give_up=self._give_up_deciding)
+        hot = threading.Thread(target=self._hot.run, args=(queryable,), name="rta-decide", daemon=True)
         hot.start()
         self._stack.callback(hot.join, 5.0)  # once the queryable is undeclared (its channel closes: the thread returns)
-        return (queryable,)
+        self._stack.callback(self._undeclare_hot)  # whichever queryable the thread has now
+        return ()
+
+    def _declare_hot(self, s):
+        """The hot thread's one queryable: on ``*/filter`` (the team key too), into a FIFO channel."""
+        return s.declare_queryable(self.keys.filter(ANY_AGENT), zenoh.handlers.FifoChannel(HOT_QUEUE))
+
+    def _redeclare_hot(self, old):
+        """A restart's queryable (the old one undeclared first: two would split the queries); None once closing."""
+        _quietly(old.undeclare)()
+        with self._hot_lock:
+            if self._hot_closing:
+                return None
+            self._hot_queryable = queryable = self._declare_hot(self.session)
+        return queryable
+
+    def _undeclare_hot(self):
+        with self._hot_lock:
+            self._hot_closing = True
+            queryable, self._hot_queryable = self._hot_queryable, None
+        if queryable is not None:
+            _quietly(queryable.undeclare)()
+
+    def _give_up_deciding(self, error: BaseException) -> None:
+        """The deciding thread cannot be restarted: leave the election (demote: the gate closes, the
+        alive token goes; the member and claim tokens go), so that a standby takes over and clients
+        fail over; status still answers, with ``healthy: false``. Its queryable goes first: a channel
+        nobody reads would fill and then hold up Zenoh's receiving thread (the status queries too)."""
+        self._undeclare_hot()
+        with self._hot_lock:
+            election = self._election
+        if election is not None:
+            election.stop()
 
     def _on_any_filter(self, query):
         """The hot thread's dispatch: the team key to the team handler, every other to the agent's."""
