@@ -462,13 +462,14 @@ def test_a_column_block_keeps_every_field_bit_exact(tmp_path):
     path = str(tmp_path / "c.log")
     recs = _write_awkward_log(path)
     header, blk = _raw_frames(path)
-    assert header["format"] == F.FORMAT_VERSION == 2 and "columns" in blk and "records" not in blk
+    assert header["format"] == F.FORMAT_VERSION == 3 and "columns" in blk and "records" not in blk
+    assert blk["columns"][F.TEAM_FIELD] == [None] * 5  # format 3: the team column (no team record here)
     assert blk["n"] == 5 and blk["columns"]["x"][0] == [7, 7, -1, -1, 6]  # one float64 buffer a vector field
     lf = F.read_log(path)
     assert [r["record"] for r in lf.records] == [0, 1, 2, 3, 4]
     for got, rec in zip(lf.records, recs, strict=True):
         want = _expected(rec, got["record"])
-        assert set(got) == set(F.FIELDS) | {"instance", "replica"}
+        assert set(got) == set(F.FIELDS) | {"instance", "replica", F.TEAM_FIELD} and got[F.TEAM_FIELD] is None
         for f in F.FIELDS:
             assert _same_bits(got[f], want[f]), (f, got[f], want[f])
     # the tools' slow path (record maps) writes the same block
@@ -535,6 +536,6 @@ def test_format_1_logs_are_still_read_and_replayed(tmp_path):
     assert all(_same_bits(a[f], b[f]) for a, b in zip(back.records, lf.records, strict=True) for f in F.FIELDS)
     status, report = R.replay([str(old)])
     assert status == 0 and report["identical"] == 6, report
-    old.write_bytes(F.frame(dict(lf.header, format=3)))  # a version this replay does not know: refused
+    old.write_bytes(F.frame(dict(lf.header, format=4)))  # a version this replay does not know: refused
     status, report = R.replay([str(old)])
-    assert status == 2 and "audit format 3" in report["errors"][0]
+    assert status == 2 and "audit format 4" in report["errors"][0]

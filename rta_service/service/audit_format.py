@@ -2,9 +2,9 @@
 
 A file is a sequence of frames. A frame is ``MAGIC`` (4 bytes), the payload length and the payload's
 CRC-32 (big-endian unsigned 32-bit each), then the payload: one msgpack map. The first frame of a
-file is the header (``{"kind": "header", "format": 2, ...}``: what replay needs to rebuild the
+file is the header (``{"kind": "header", "format": 3, ...}``: what replay needs to rebuild the
 filters); every other frame is a block of the records the writer flushed together, stored by
-column (format 2)::
+column (formats 2 and 3)::
 
     {"kind": "block", "n": records, "columns": {field: column}, "names": [[constraint names], ...],
      "instance": zid, "replica": {...} | None, "dropped": {agent: n}}
@@ -13,7 +13,9 @@ column (format 2)::
 as a list of ``n`` values; a vector field (``x``, ``u_des``, ``u``) as ``[lengths, bytes]``, the
 block's vectors concatenated as raw little-endian float64 (length -1: None); ``values`` as
 ``[name indices, bytes]``, record i's values being ``len(names[idx[i]])`` float64s of the bytes
-in order (index None: no values). Why msgpack and not JSON lines: a float64 is carried as its 8
+in order (index None: no values); format 3 adds the ``team`` column (None but for a ``team``
+record: one call of a group's vmapped team program, its members and group, :func:`team_payload`).
+Why msgpack and not JSON lines: a float64 is carried as its 8
 bytes, so NaN, ±inf and every finite value round-trip bit for bit (JSON has no NaN, and orjson
 writes it as null). Why columns: the writer thread shares the GIL with the deciding threads, so its
 CPU per record is taken from them; a column block is built by a few C loops a block (one
@@ -23,9 +25,10 @@ middle of a write) recognisable as a *truncated tail*, the CRC makes a damaged c
 recognisable as *corrupt* instead of being decoded into wrong numbers, and a whole frame whose
 columns disagree (lengths, counts, name indices) is refused as not a block of audit records.
 
-Format 1 (an array a record, :func:`to_wire` / :func:`from_wire`) is still read, no longer written.
-:func:`read_log` turns every record, of either format, into a map of :data:`FIELDS` (plus its
-block's ``instance`` and ``replica``), vectors as lists of floats.
+Formats 2 (no team column) and 1 (an array a record, :func:`to_wire` / :func:`from_wire`) are still
+read, no longer written. :func:`read_log` turns every record, of any format, into a map of
+:data:`FIELDS` (plus its block's ``instance`` and ``replica``, and ``team``: None, or
+:func:`team_members`), vectors as lists of floats.
 
 Nothing here holds a thread or a file open: :func:`frame` builds bytes, :func:`read_log` reads one
 file whole.

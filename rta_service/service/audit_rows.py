@@ -8,8 +8,9 @@ them back from memory gone cold, then freed them: 5 to 10 µs of CPU a record, t
 deciding threads through the interpreter lock. Here the deciding thread copies what it decided,
 while it is still in cache, into one flat tuple a row in a preallocated ring: ``x`` and ``u_des``
 as their float64 bytes (``tobytes``: one ``memcpy`` each), the reply's ``u`` and constraint
-values as little-endian float64 bytes (one ``struct.pack`` each), its ``active`` rows' and its
-values' and its stale parts' names as interned tuples (one object a distinct set), the scalars as they are. A row's
+values together as little-endian float64 bytes (one ``struct.pack``; the writer splits them a
+block at a time), its ``active`` rows' and its values' and its stale parts' names as interned
+tuples (one object a distinct set), the scalars as they are. A row's
 own objects are its tuple and its bytes: it holds no container the collector has to follow (bytes,
 strings and numbers are not tracked; the row is untracked at its first collection that finds it),
 so nothing reaches the oldest generation, and the reply dict is garbage as soon as the reply is
@@ -20,8 +21,8 @@ The writer takes a whole run of consecutive rows at once: one transposition of t
 :func:`~rta_service.service.audit_format.columns`'s format-2 block, the same bytes
 (``tests/test_audit_rows.py`` compares them frame for frame).
 
-A record that does not fit (a refusal with no ``x``, a watchdog record with no ``u_des``, a
-vector that is not 1-D float64, anything unusual) is kept as its original record tuple
+A record that does not fit (a refusal with no ``x``, a watchdog record with no ``u_des``, a team
+record, a vector that is not 1-D float64, anything unusual) is kept as its original record tuple
 (:class:`Slow`), and a run holding one is encoded by
 :func:`~rta_service.service.audit_format.columns` (the slower path, for rare records).
 
