@@ -15,7 +15,7 @@ rounds: the service's whole time per request, transport included) and, in this p
 writer thread running beside it). Target: the audit costs <= 10 % of the service's time per request.
 
     python bench/service_latency.py [--scenario inspection] [--n 3000]
-    python bench/service_latency.py --audit-only [--rounds 10] [--n 3000]
+    python bench/service_latency.py --audit-only [--rounds 10] [--n 3000] [--no-zenoh] [--baseline DIR]
 
 Low-latency A/B (``[service] spin_us``, docs/configuration.md; bench/low_latency_ab.py): one agent
 at 1 kHz against services with and without the option, alternating rounds, p50/p99 and the
@@ -217,6 +217,84 @@ def audit_ab_inprocess(spec: str, options: dict, n: int, rounds: int, tmpdir: st
             "target_le_10pct": frac["cpu"] <= 0.10}
 
 
+def audit_ab_baseline(spec: str, options: dict, n: int, rounds: int, tmpdir: str, base_dir: str) -> dict:
+    """Same-run A/B of the audit's hot path against an earlier tree's (``base_dir``, e.g. ``git archive
+    06948fc rta_service | tar -x -C DIR``): three ServiceHosts in this process, audit off, audit on
+    with ``base_dir``'s ``audit.py`` + ``audit_rows.py`` (loaded beside this tree's, the rest of the
+    service shared), audit on with this tree's; interleaved rounds (the order alternating), medians of
+    the process's CPU per request, the deciding thread's and the writer thread's."""
+    import importlib.util
+
+    from rta_service.service import protocol as P
+    from rta_service.service.config import ServiceConfig
+    from rta_service.service.host import ServiceHost, header_for
+    from rta_service.service.scenario import load_scenario as load
+
+    def module(name: str, path: str, **globals_):
+        spec_ = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec_)
+        spec_.loader.exec_module(mod)
+        mod.__dict__.update(globals_)  # its imports of its sibling replaced by the baseline's
+        return mod
+
+    base = os.path.join(base_dir, "rta_service", "service")
+    base_rows = module("baseline_audit_rows", os.path.join(base, "audit_rows.py"))
+    base_audit = module("baseline_audit", os.path.join(base, "audit.py"), R=base_rows)
+    sc = load(spec, options)
+    agent = list(sc.agents)[0]
+    hosts = {}
+    for mode in ("off", "baseline", "this"):
+        cfg = ServiceConfig(scenario=spec, scenario_options=dict(options), agents=[agent])
+        if mode != "off":
+            cfg.audit.path = os.path.join(tmpdir, f"ab-{mode}.log")
+        h = ServiceHost(sc, cfg)
+        if mode == "baseline":
+            h.audit = base_audit.AuditLog(cfg.audit, header_for(cfg, sc, h.agent_names, "baseline"))
+        h.warmup()
+        h.start()
+        hosts[mode] = h
+    x = np.asarray(sc.initial_state(), dtype=np.float64)
+    u = np.asarray(sc.primary(agent, x, 0.0), dtype=np.float64) if hasattr(sc, "primary") else np.zeros(sc.control_dim)
+    dt = float(sc.dt)
+    seq = dict.fromkeys(hosts, 0)
+    cpu, deciding, writer = ({m: [] for m in hosts} for _ in range(3))
+    clocks = {m: time.pthread_getcpuclockid(h.audit._thread.ident) for m, h in hosts.items() if m != "off"}
+    modes = list(hosts)
+    for r in range(rounds):
+        for mode in (modes if r % 2 == 0 else modes[::-1]):
+            h = hosts[mode]
+            bodies = []
+            for _ in range(n):
+                seq[mode] += 1
+                bodies.append(P.encode_filter_request(seq[mode], seq[mode] * dt, x, u, dt))
+            w0 = time.clock_gettime(clocks[mode]) if mode in clocks else 0.0
+            c0, m0 = time.process_time(), time.thread_time()
+            for b in bodies:
+                ok, _, _ = h.handle_filter(agent, b, None)
+                assert ok
+            m1 = time.thread_time()
+            if mode != "off":  # the round's records written within the round (as audit_ab_inprocess)
+                h.audit.drain_soon()
+                end = time.monotonic() + 10
+                while h.audit.written < seq[mode] and time.monotonic() < end:
+                    time.sleep(0.002)
+                writer[mode].append((time.clock_gettime(clocks[mode]) - w0) / n * 1e6)
+            cpu[mode].append((time.process_time() - c0) / n * 1e6)
+            deciding[mode].append((m1 - m0) / n * 1e6)
+    written = {m: h.audit.status().get("records_written") for m, h in hosts.items()}
+    for h in hosts.values():
+        h.stop()
+    med = {k: {m: float(np.median(v[m])) if v[m] else 0.0 for m in v} for k, v in
+           (("cpu", cpu), ("deciding", deciding), ("writer", writer))}
+    off = med["cpu"]["off"]
+    return {"rounds": rounds, "requests_per_round": n, "baseline_dir": base_dir,
+            "cpu_us_per_request": {m: round(v, 2) for m, v in med["cpu"].items()},
+            "cpu_overhead_fraction": {m: round((med["cpu"][m] - off) / off, 4) for m in ("baseline", "this")},
+            "deciding_thread_us_per_request": {m: round(v, 2) for m, v in med["deciding"].items()},
+            "writer_thread_us_per_record": {m: round(med["writer"][m], 2) for m in ("baseline", "this")},
+            "records_written": written, "target_le_10pct": (med["cpu"]["this"] - off) / off <= 0.10}
+
+
 def record_costs(host, agent, x, u, dt, tmpdir: str, n: int = 5000) -> dict:
     """The audit's own CPU cost per record, apart: the deciding thread's put, and the writer's encode + write."""
     from rta_service.service import audit_format as AF
@@ -340,7 +418,8 @@ def main() -> int:
                     help="run only the low-latency A/B ([service] spin_us; --n: requests per round)")
     ap.add_argument("--spin-us", dest="spin_us", type=int, default=1500, help="with --spin-ab: the window in µs")
     ap.add_argument("--team", action="store_true", help="run only the team-request measurement (bench/team_latency.py)")
-    ap.add_argument("--baseline", metavar="DIR", help="with --team: an earlier source tree, measured in the same run")
+    ap.add_argument("--baseline", metavar="DIR", help="with --team or --audit-only: an earlier source tree, measured in "
+                                                      "the same run (--audit-only: its audit.py + audit_rows.py in process)")
     ap.add_argument("--echo", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--echo-size", type=int, default=300, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -387,6 +466,8 @@ def main() -> int:
                    "load_average": os.getloadavg(),
                    "audit_ab_inprocess": audit_ab_inprocess(spec, {"n_agents": 5} if ":" in spec else {}, a.n // a.rounds,
                                                             a.rounds, tmpdir),
+                   "audit_ab_baseline": None if not a.baseline else audit_ab_baseline(
+                       spec, {"n_agents": 5} if ":" in spec else {}, a.n // a.rounds, a.rounds, tmpdir, a.baseline),
                    "audit_ab_zenoh": None if a.no_zenoh else audit_ab_zenoh(None, spec, main_cfg, a.n // a.rounds,
                                                                              a.rounds, tmpdir)}
         os.unlink(main_cfg)
