@@ -16,9 +16,11 @@ FIFO channel and the thread: the transport's queryable is wrapped so that its re
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
+import zenoh
 
 from rta_service.service import config as C
 from rta_service.service import zenoh_transport as ZT
@@ -188,3 +190,95 @@ def test_a_lone_replica_that_gives_up_withdraws_its_token(breaks):
         t0 = time.monotonic()
         server.stop()
         assert time.monotonic() - t0 < 5.0
+
+
+def test_a_channel_closed_while_the_service_runs_is_a_failure_and_restarted():
+    """Only the transport's own close ends the thread quietly: a filter queryable undeclared under a
+    running service (its channel closed) is restarted like a receive error."""
+    server, port = _server("hotclosed")
+    client = RTAClient(connect=[ep(port)], service="hotclosed", timeout=0.5)
+    try:
+        client.wait_ready(10.0)
+        requests = _Requests(client)
+        assert requests.send().status == "ok"
+        server.transport._hot_queryable.undeclare()  # not by the transport's close
+        assert requests.first_answer(RECOVER_S).status == "ok"
+        replica = client.status()["replica"]
+        assert replica["healthy"] is True and replica["decide_restarts"] == 1
+        assert "closed while the service was running" in replica["decide_error"]
+    finally:
+        client.close()
+        server.stop()
+
+
+HOT_KEY = "rta/hotdecider/agent1/filter"
+
+
+class _Panic(BaseException):
+    """What pyo3 raises for a Rust panic (``PanicException`` derives from BaseException, not Exception)."""
+
+
+class _Clock:
+    def __init__(self, step_s: float):
+        self.now, self.step_s = 0.0, step_s
+
+    def __call__(self) -> float:
+        self.now += self.step_s
+        return self.now
+
+
+@pytest.mark.parametrize("clock_step_s,healthy", [(0.0, False), (61.0, True)], ids=["within-the-window", "spread-out"])
+def test_the_restart_budget_is_counted_within_its_window(clock_step_s, healthy):
+    """``HotDecider`` on a real Zenoh FIFO queryable: a handler that lets a panic through (a
+    BaseException) and receives that break, five failures in all. Within one window the fourth
+    gives up (``give_up`` once, with the error); spread over more than the window each is restarted
+    and the thread still answers."""
+    from rta_service.service.spin_wait import RESTART_WINDOW_S, HotDecider
+
+    assert RESTART_WINDOW_S < 61.0
+    session = zenoh.open(C.zenoh_config(C.ZenohSettings(listen=[ep(free_port())])))
+    failures, gave_up = {"n": 5}, []
+    breaks: dict = {}
+
+    def declare():
+        return _BreakingReceive(session.declare_queryable(HOT_KEY, zenoh.handlers.FifoChannel(8)), breaks, "t")
+
+    def redeclare(old):
+        old.undeclare()
+        breaks["t"] = 1 if failures["n"] > 0 else 0  # the new queryable's first receive breaks too, while any are left
+        failures["n"] -= breaks["t"]
+        return declare()
+
+    def handle(query):
+        query.reply(query.key_expr, b"decided")
+        if failures["n"] > 0:
+            failures["n"] -= 1
+            raise _Panic("a panic out of reply")
+
+    hot = HotDecider(redeclare, handle, 0.0, closing=lambda: False, give_up=gave_up.append, clock=_Clock(clock_step_s))
+    t = threading.Thread(target=hot.run, args=(declare(),), daemon=True)
+    t.start()
+    try:
+        t0 = time.monotonic()
+        answers = [r.ok.payload.to_bytes() for r in session.get(HOT_KEY, timeout=2.0) if r.ok is not None]
+        assert answers == [b"decided"]  # answered, then the panic ends that loop
+        # and the query's final reply came at once: the panic's traceback (kept by the log record) holds
+        # no reference to the query, which would keep the get open until its timeout
+        assert time.monotonic() - t0 < 1.0
+        deadline = time.monotonic() + 2.0
+        while failures["n"] > 0 and not gave_up and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if healthy:
+            deadline = time.monotonic() + 2.0
+            while hot.restarts < 5 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert [r.ok.payload.to_bytes() for r in session.get(HOT_KEY, timeout=2.0) if r.ok is not None] == [b"decided"]
+            assert t.is_alive() and gave_up == [] and hot.describe()["healthy"] is True and hot.restarts == 5
+        else:
+            t.join(2.0)
+            assert not t.is_alive()
+            assert len(gave_up) == 1 and isinstance(gave_up[0], (_Panic, RuntimeError))
+            assert hot.describe() == {"healthy": False, "decide_restarts": 3, "decide_error": hot.last_error}
+    finally:
+        session.close()
+        t.join(5.0)

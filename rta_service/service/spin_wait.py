@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+import traceback
 from collections import deque
 from typing import Any, Callable
 
@@ -112,6 +113,9 @@ class HotDecider:
             try:
                 error = serve_hot(queryable, self.handle, self.spin_s)
             except BaseException as exc:  # noqa: BLE001 - what serve_hot let through (a handler's panic)
+                # its traceback's frames hold the query: Zenoh sends the query's final reply (the
+                # client's get returns) only once the query is dropped, and a log record keeps them
+                traceback.clear_frames(exc.__traceback__)
                 log.error("hot filter thread: ended by an exception", exc_info=exc)
                 error = exc
             if self.closing():
