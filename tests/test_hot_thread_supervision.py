@@ -211,6 +211,25 @@ def test_a_channel_closed_while_the_service_runs_is_a_failure_and_restarted():
         server.stop()
 
 
+def test_a_replica_whose_thread_fails_while_it_starts_never_leads(monkeypatch):
+    """Every receive breaks from the first: the thread gives up within milliseconds, before the
+    election has started; the replica still starts (its status answers), but never leads."""
+    real = ZT.ZenohTransport._declare_hot
+    always = {"any": 10**6}
+    monkeypatch.setattr(ZT.ZenohTransport, "_declare_hot", lambda self, s: _BreakingReceive(real(self, s), always, "any"))
+    server, port = _server("hotstart")
+    client = RTAClient(connect=[ep(port)], service="hotstart", timeout=0.5)
+    try:
+        with pytest.raises(RTAUnavailable):
+            client.wait_ready(1.0)  # a lone peer leads 0.2 s after its first link: this one never does
+        replica = client.status()["replica"]
+        assert replica["healthy"] is False and replica["role"] == "standby" and replica["promotions"] == 0
+        assert replica["decide_restarts"] == RESTARTS and "the receive broke" in replica["decide_error"]
+    finally:
+        client.close()
+        server.stop()
+
+
 HOT_KEY = "rta/hotdecider/agent1/filter"
 
 

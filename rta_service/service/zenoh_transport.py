@@ -123,6 +123,7 @@ class ZenohTransport:
         self._hot_queryable = None
         self._hot_lock = threading.Lock()
         self._hot_closing = False
+        self._election_started = False
 
     # ------------------------------------------------------------------ Outlet
     def publish_safe(self, agent: str, body: bytes, encoding: str) -> bool:
@@ -284,11 +285,12 @@ class ZenohTransport:
             stack.callback(_quietly(entity.undeclare))
         self.host.start()
         # the election last: a leader's token means every declaration above is in place
-        with self._hot_lock:  # a deciding thread that gave up meanwhile finds it (and stops it) or not
-            self._election = ReplicaElection(s, keys, self._promote, self._demote, settle_s=self.settle_s)
+        self._election = ReplicaElection(s, keys, self._promote, self._demote, settle_s=self.settle_s)
         stack.callback(self._election.stop)
         self._election.start()
-        if self._hot is not None and not self._hot.healthy:  # it gave up before the election was there
+        with self._hot_lock:  # from now on a deciding thread that gives up stops the election itself
+            self._election_started = True
+        if self._hot is not None and not self._hot.healthy:  # it gave up before: stop it here
             self._election.stop()
         return self
 
@@ -335,8 +337,8 @@ class ZenohTransport:
         fail over; status still answers, with ``healthy: false``. Its queryable goes first: a channel
         nobody reads would fill and then hold up Zenoh's receiving thread (the status queries too)."""
         self._undeclare_hot()
-        with self._hot_lock:
-            election = self._election
+        with self._hot_lock:  # not while it starts (a stop then would leave start waiting): _open stops it after
+            election = self._election if self._election_started else None
         if election is not None:
             election.stop()
 
