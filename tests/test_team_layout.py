@@ -8,6 +8,7 @@ output matrices in the packed layout, so the test is fast and reaches rows a rea
 from __future__ import annotations
 
 import struct
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ import pytest
 from rta_service import status as S
 from rta_service.filters.records import MODE_NAMES, SOURCE_NAMES, FilterResult, PackedLayout
 from rta_service.service import protocol as P
-from rta_service.service.team_requests import _reply
+from rta_service.service.team_requests import _replies
 
 K, N_STATE, M = 6, 4, 3
 ROWS = ("keep_out", "speed", "fuel", "sun")
@@ -77,15 +78,18 @@ def test_batch_decode_equals_the_per_row_decode(points, phi_is_h):
 
 @pytest.mark.parametrize("points", [False, True], ids=["explicit", "trajectory_points"])
 def test_batch_replies_equal_the_single_request_replies(points):
-    """The service's reply of each row (team_requests._reply) is ``result_to_reply`` of its FilterResult."""
+    """The service's reply of each row (team_requests._replies) is ``result_to_reply`` of its FilterResult."""
     out = random_out(np.random.default_rng(11), 30, points, phi_is_h=True)
     L = layout()
     d = L.rows(out)
-    for j, r in enumerate(per_row(out)):
+    members = [SimpleNamespace(seq=100 + j) for j in range(len(out))]
+    replies = _replies(members, d, L.constraint_names)
+    assert len(replies) == len(out)
+    for j, (r, got) in enumerate(zip(per_row(out), replies)):
         want = P.result_to_reply(100 + j, r, 0.0)
-        got = _reply(100 + j, d, j, L.constraint_names)
         assert bits(got) == bits(want)
         assert got.keys() == want.keys()
+    assert {"trajectory" in got for got in replies} == {True, False}  # both kinds of row were there
 
 
 def test_an_unknown_code_is_refused_as_by_the_per_row_decode():

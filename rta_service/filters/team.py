@@ -98,7 +98,9 @@ class TeamFilter:
     def decide(self, x, u_des, dt: float) -> np.ndarray:
         """``filter``'s decisions as the packed output, one row per agent (``PackedLayout`` says
         where each field lies; :meth:`PackedLayout.rows` decodes them all at once): for a caller
-        that builds its own records from the batch. Every agent's filter state is advanced.
+        that builds its own records from the batch. Every agent's filter state is advanced: afterwards
+        ``_flat`` is a fresh ``(N, k)`` array of the next states, which later calls replace and never
+        write into (so a caller may hand its rows on as views).
 
         Raises:
             InvalidInputError: as :meth:`filter`.

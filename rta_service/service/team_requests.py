@@ -381,28 +381,34 @@ class TeamRequests:
             return False
         rows = self._rows[key]
         idx = [rows[m.name] for m in part]
-        U = np.zeros((len(names), self.host.control_dim))
-        for i, m in zip(idx, part):
-            U[i] = m.u_des
+        whole = len(idx) == len(names) and idx == self._in_order[key]
+        if whole:  # the request names the whole group in order: its commands are U's rows (one copy)
+            U = np.array([m.u_des for m in part], dtype=np.float64)
+        else:
+            U = np.zeros((len(names), self.host.control_dim))
+            for i, m in zip(idx, part):
+                U[i] = m.u_des
         layout = team.filt._packing
         with self._team_locks[key]:  # two team requests on parts of one group share its TeamFilter
-            # each agent's own filter state in (the members not asked for: theirs, and their rows dropped)
-            team._flat = np.stack([self.host.agents[a].rta._flat for a in names])
+            # each agent's own filter state in (the members not asked for: theirs, and their rows dropped);
+            # np.array of the equal-length rows is one copy (np.stack: 4x that for 64 rows)
+            team._flat = np.array([self.host.agents[a].rta._flat for a in names], dtype=np.float64)
             try:
                 out = team.decide(req.x, U, req.dt)
-                if len(idx) != len(names) or idx != self._in_order[key]:
+                if not whole:
                     out = out[idx]  # the members' rows, in their order
                 decoded = layout.rows(out)
             except Exception:  # noqa: BLE001 - e.g. invalid_input: each agent alone says what it is
                 log.debug("team program refused; deciding alone", exc_info=True)
                 return False
+            # decide leaves the next filter states in a fresh array (team._flat), which the next call
+            # replaces and never writes into: a member's row of it is its state (no copy per agent)
+            states = team._flat if whole else team._flat[idx]
         ok = self._commands_ok(key, names, idx, out[:, layout.u], layout.m).tolist()
-        states = out[:, layout.state]
-        for j, m in enumerate(part):
-            reply = _reply(m.seq, decoded, j, layout.constraint_names)
+        for j, (m, reply) in enumerate(zip(part, _replies(part, decoded, layout.constraint_names))):
             m.team = names
             if ok[j]:
-                m.rt.rta._flat = states[j].copy()
+                m.rt.rta._flat = states[j]
                 m.entry, m.finite = reply, decoded.finite[j]
             else:  # the filter state stays as it was (the decision failed), as in host.decide
                 m.entry = self._internal_error(m, req, reply["u"])
@@ -479,15 +485,20 @@ class TeamRequests:
             host._record(AF.DECIDE, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, reply)
 
 
-def _reply(seq: int, d: Any, j: int, names: tuple[str, ...]) -> dict:
-    """Row ``j`` of decoded team output ``d`` (:class:`~rta_service.filters.records.DecodedRows`) as
-    a reply: exactly ``protocol.result_to_reply(seq, result, 0.0)`` of that row's ``FilterResult``."""
-    reply = {"v": P.PROTOCOL_VERSION, "seq": seq, "u": d.u[j], "intervening": d.intervening[j],
-             "active": list(d.active[j]), "values": dict(zip(names, d.h[j])), "status": d.status[j],
-             "fallback": d.fallback[j], "latency_us": 0.0}
-    if d.trajectory[j] == P.TRAJECTORY_MODEL_FALLBACK:
-        reply[P.TRAJECTORY_FIELD] = P.TRAJECTORY_MODEL_FALLBACK
-    return reply
+def _replies(part: list[_Member], d: Any, names: tuple[str, ...]) -> list[dict]:
+    """Member ``j``'s reply from row ``j`` of decoded team output ``d``
+    (:class:`~rta_service.filters.records.DecodedRows`), every row: exactly
+    ``protocol.result_to_reply(seq, result, 0.0)`` of that row's ``FilterResult`` (one pass over
+    the batch's columns, no per-row indexing)."""
+    v, model = P.PROTOCOL_VERSION, P.TRAJECTORY_MODEL_FALLBACK
+    replies = [{"v": v, "seq": m.seq, "u": u, "intervening": iv, "active": list(act), "values": dict(zip(names, h)),
+                "status": st, "fallback": fb, "latency_us": 0.0}
+               for m, u, iv, act, h, st, fb in zip(part, d.u, d.intervening, d.active, d.h, d.status, d.fallback)]
+    if model in d.trajectory:
+        for reply, source in zip(replies, d.trajectory):
+            if source == model:
+                reply[P.TRAJECTORY_FIELD] = model
+    return replies
 
 
 def _all_finite(entries: dict, lat: float, known: set) -> bool:
