@@ -25,8 +25,8 @@ Reported: requests sent, answered, refused, bad, unanswered (no reply within the
 at all), late (round trip over ``--late-ms``, default one period); round-trip percentiles; the
 achieved rate; how late the sender itself was (to tell a client limit from a service one); the
 service process' RSS over time and its least-squares slope in MB/min, over the whole phase and over
-its second half (the status' latency window, 8192 requests per agent, fills first: up to ~0.3 MB
-per agent, bounded); where the service's time goes (``service_cpu_us_per_request``: each of its
+its second half (past the start and any overload's queues, whose high-water mark the allocator
+keeps); where the service's time goes (``service_cpu_us_per_request``: each of its
 threads' CPU per answered request, from ``/proc``: ``python`` is the Python threads, where the
 filter callback runs; ``rx-``, ``tx-``, ``net-``, ``acc-`` Zenoh's own; ``service_latency_us``: the
 host's own time per decision, from the status), and this client's CPU per request, whole process
