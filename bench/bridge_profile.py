@@ -40,6 +40,7 @@ SPANS = (
     ("service: the filter (rta.filter + reply dict + bounds check)", "s.filter0", "s.filter1"),
     ("service: filter -> safe put (seq/t, counters, audit row)", "s.filter1", "s.pub0"),
     ("service: encode + the safe put call", "s.pub0", "s.pub1"),
+    ("  of which the put call itself", "s.put0", "s.put1"),
     ("zenoh hop 2: safe put -> bridge's receiving thread", "s.pub0", "b.rx"),
     ("bridge: reply parsed (FilterReply.from_message)", "b.rx", "b.parsed"),
     ("bridge: queue -> the waiting bridge thread (wake-up)", "b.parsed", "b.woken"),
@@ -180,6 +181,8 @@ def main(argv=None) -> int:
     ap.add_argument("--bridge-warm-us", type=int, default=0,
                     help="experiment: the bridge's offboard thread warms its decision path this long before each "
                          "expected setpoint and busy-polls its socket (µs)")
+    ap.add_argument("--safe-express", action="store_true",
+                    help="experiment: the service's safe publishers are express (each put sent at once)")
     ap.add_argument("--unix", action="store_true", help="the service listens on a unix socket (unixsock-stream)")
     args = ap.parse_args(argv)
     Bridge._decide = _stamped_bridge_decide
@@ -194,6 +197,8 @@ def main(argv=None) -> int:
         cmd = [sys.executable, os.path.join(HERE, "bridge_profile_service.py"), out,
                "serve", "--config", cfg, "--listen", endpoint]
         extra = {"RTA_PROFILE_HOT_STREAMS": str(args.hot_streams_us)} if args.hot_streams_us else {}
+        if args.safe_express:
+            extra["RTA_PROFILE_SAFE_EXPRESS"] = "1"
         if args.warm_spin_us:
             extra["RTA_PROFILE_WARM_SPIN_US"] = str(args.warm_spin_us)
         if args.prewarm_us:

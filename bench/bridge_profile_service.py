@@ -7,7 +7,8 @@ host's ``handle_desired``, the filter call (``ServiceHost.decide``) and the ``sa
 each desired with ``time.perf_counter()`` (CLOCK_MONOTONIC: the same clock in every process on the
 host, so the bridge's stamps and these line up): Zenoh's receiving thread has it (``rx``), the
 stream worker takes it (``worker``), the filter starts and ends (``filter0``/``filter1``), the
-``safe`` put starts and returns (``pub0``/``pub1``). Written to OUT.json at exit (SIGTERM included).
+``safe`` message's encoding starts (``pub0``), its put starts and returns (``put0``/``put1``), the
+publish returns (``pub1``). Written to OUT.json at exit (SIGTERM included).
 
 Experiments (environment variables, set by ``bench/bridge_profile.py``'s flags; none is in the package):
 
@@ -16,6 +17,7 @@ Experiments (environment variables, set by ``bench/bridge_profile.py``'s flags; 
   thread that busy-polls US µs after each sample before it blocks (the stream analogue of ``spin_us``).
 * ``RTA_PROFILE_PREWARM_US=US`` (``--prewarm-us``): the stream worker runs the agent's filter off the
   record (:class:`PreWarm`) US µs before each expected desired, then blocks again.
+* ``RTA_PROFILE_SAFE_EXPRESS=1`` (``--safe-express``): the ``safe`` publishers are declared ``express``.
 * ``RTA_PROFILE_WARM_SPIN_US=US`` (``--warm-spin-us``): the hot thread of the first, which naps in 1 ms
   steps while a warm-up is pending, warms the filter US µs before the expected desired and busy-polls
   up to 2·US for it (a desired that comes earlier waits up to a nap: an experiment, not a design).
@@ -70,6 +72,16 @@ def _stamped_decide(self, rt, seq, x, u_des, dt):
 
 
 _publish = H.ServiceHost._publish_safe
+_outlet_publish = ZT.ZenohTransport.publish_safe
+
+
+def _stamped_outlet_publish(self, agent, body, encoding):
+    _current["put0"] = clock()
+    try:
+        return _outlet_publish(self, agent, body, encoding)
+    finally:
+        _current["put1"] = clock()
+
 
 
 def _stamped_publish(self, agent, reply, enc, strict_json=False):
@@ -93,6 +105,28 @@ class _Marker:
 class _Dummy:
     def undeclare(self):
         pass
+
+
+class _ExpressSafe:
+    """A session proxy (experiment only): every ``.../safe`` publisher is declared ``express``."""
+
+    def __init__(self, session):
+        self._s = session
+
+    def __getattr__(self, name):
+        return getattr(self._s, name)
+
+    def __enter__(self):
+        self._s.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self._s.__exit__(*exc)
+
+    def declare_publisher(self, key, **kw):
+        if str(key).endswith("/safe"):
+            kw["express"] = True
+        return self._s.declare_publisher(key, **kw)
 
 
 class _HotSession:
@@ -316,6 +350,9 @@ def main() -> int:
     if lead_us:  # experiment: the stream worker warms the filter before each expected desired (no spin)
         _install_prewarm(int(lead_us) * 1e-6)
         ZT._run_in_order = _run_in_order_warming
+    if os.environ.get("RTA_PROFILE_SAFE_EXPRESS"):  # experiment: the safe publishers express
+        open_session = ZT.zenoh.open
+        ZT.zenoh.open = lambda conf: _ExpressSafe(open_session(conf))
     hot = os.environ.get("RTA_PROFILE_HOT_STREAMS")
     if hot:  # experiment: the stream path on a hot thread (bench/bridge_profile.py --hot-streams-us)
         spin_s = int(hot) * 1e-6
@@ -324,6 +361,7 @@ def main() -> int:
         ZT.zenoh.open = lambda conf: _HotSession(real_open(conf), spin_s)
     H.ServiceHost.decide = _stamped_decide
     H.ServiceHost._publish_safe = _stamped_publish
+    ZT.ZenohTransport.publish_safe = _stamped_outlet_publish
 
     def dump():
         with open(out, "w") as fh:
