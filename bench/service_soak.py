@@ -314,7 +314,6 @@ def phase(queriers: list, zenoh, pid: int, agents: list[str], rate: float, secon
     t0 = time.perf_counter() + 0.05
     stop_at = t0 + seconds + 0.5
     clock, sleep, sent_at, planned = time.perf_counter, time.sleep, out.sent, out.planned
-    j = 0
     for j in range(n):  # request j: agent j % A, its (j // A)-th request
         a = j % A
         due = t0 + j * step
@@ -329,8 +328,6 @@ def phase(queriers: list, zenoh, pid: int, agents: list[str], rate: float, secon
         out.n_sent = j + 1
         sent_at[j] = clock()
         queriers[a].get(callback, payload=body, encoding=enc)
-    else:
-        j = n
     sent = out.n_sent
     send_end = time.perf_counter()
     deadline = time.monotonic() + options.timeout + 2.0  # a query's last word: its reply or Zenoh's Timeout
