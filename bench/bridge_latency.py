@@ -17,6 +17,7 @@ the bridge-internal in→out times, of which the decider's round trip (desired p
 reply in hand: both Zenoh hops and the service) and inside the service (its
 ``latency_us``), and the machine's load average. ``--spin-us N``: the decider
 busy-waits up to N µs for each reply before it blocks (``ServiceDecider(spin_s=)``).
+Where the time goes, step by step across both processes: ``bench/bridge_profile.py``.
 """
 
 from __future__ import annotations
