@@ -212,8 +212,8 @@ def columns(recs: list[tuple], records: list) -> dict:
         return {"n": 0, "columns": cols, "names": []}
     kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at = zip(*recs)
     team = [None] * n
-    if TEAM in kind:  # a team record's "reply" is its team payload: the team column, and its latency
-        team = [r if k == TEAM else None for k, r in zip(kind, reply)]
+    if TEAM in kind:  # a team record's "reply" is its team payload (or what it is built from): the team column
+        team = [None if k != TEAM else team_payload(*r) if type(r) is TeamDecision else r for k, r in zip(kind, reply)]
         reply = tuple(None if k == TEAM else r for k, r in zip(kind, reply))
     try:  # every record with a reply (the usual block)
         u, values, active, status, fallback, intervening, latency = zip(*map(_reply_fields, reply))
@@ -303,21 +303,34 @@ def team_payload(group, members, latency_us: float) -> dict:
          "u": [lengths, f64 bytes], "values": [name indices, f64 bytes], "names": [[constraint names], ...],
          "active": [[rows], ...], "status": [...], "fallback": [...], "intervening": [...], "latency_us": float}
     """
-    index: dict[tuple, int] = {}
-    idx, ud, u, vals = [], [], [], []
-    for _, _, u_des, reply in members:
-        v = reply["values"]
-        idx.append(index.setdefault(tuple(v), len(index)))
-        ud.append(f64_bytes(u_des))
-        u.append(f64_bytes(reply["u"]))
-        vals.append(f64_bytes(list(v.values())))
-    replies = [m[3] for m in members]
-    return {"group": tuple(group), "agents": tuple(m[0] for m in members), "seq": tuple(m[1] for m in members),
-            "u_des": (tuple(len(b) // 8 for b in ud), b"".join(ud)), "u": (tuple(len(b) // 8 for b in u), b"".join(u)),
-            "values": (tuple(idx), b"".join(vals)), "names": tuple(map(list, index)),
-            "active": tuple(tuple(r["active"]) for r in replies), "status": tuple(r["status"] for r in replies),
-            "fallback": tuple(r["fallback"] for r in replies), "intervening": tuple(r["intervening"] for r in replies),
-            "latency_us": float(latency_us)}
+    replies = list(map(operator.itemgetter(3), members))
+    us = list(map(operator.itemgetter("u"), replies))
+    values = list(map(operator.itemgetter("values"), replies))
+    keys = list(map(tuple, values))  # each member's constraint names (one set for a group, but a fail-safe's none)
+    index = {k: i for i, k in enumerate(dict.fromkeys(keys))}
+    u_des = list(map(operator.itemgetter(2), members))  # each a 1-D float64 array (team_requests' checked u_des)
+    # a few C loops for the whole team, not Python work a member (the deciding thread pays this)
+    return {"group": tuple(group), "agents": tuple(map(operator.itemgetter(0), members)),
+            "seq": tuple(map(operator.itemgetter(1), members)),
+            "u_des": (tuple(map(len, u_des)), _le(np.concatenate(u_des, dtype=np.float64))),
+            "u": (tuple(map(len, us)), _floats(list(itertools.chain.from_iterable(us)))),
+            "values": (tuple(map(index.__getitem__, keys)),
+                       _floats(list(itertools.chain.from_iterable(map(dict.values, values))))),
+            "names": tuple(map(list, index)), "active": tuple(map(tuple, map(operator.itemgetter("active"), replies))),
+            "status": tuple(map(operator.itemgetter("status"), replies)),
+            "fallback": tuple(map(operator.itemgetter("fallback"), replies)),
+            "intervening": tuple(map(operator.itemgetter("intervening"), replies)), "latency_us": float(latency_us)}
+
+
+class TeamDecision(tuple):
+    """A queued team record's ``(group, members, latency_us)``, ``members`` as :func:`team_payload`
+    takes them: the writer builds the payload (:func:`columns`), not the deciding thread. Why: in
+    the served loop the payload's few dozen C calls cost the deciding thread about 30 µs a 5-agent
+    team request (each 0.5 to 1.5 µs there), on its reply's latency; holding the members' replies
+    until the writer came is safe because nothing changes a reply once it is decided (it may be
+    cached and sent again, as it is)."""
+
+    __slots__ = ()
 
 
 def put_team_records(record, members, req, latency_us: float) -> None:
@@ -331,7 +344,7 @@ def put_team_records(record, members, req, latency_us: float) -> None:
     order = {a: i for i, a in enumerate(req.entries)}
     for group, part in parts.items():
         part.sort(key=lambda m: order[m.name])
-        team = team_payload(group, [(m.name, m.seq, m.u_des, m.entry) for m in part], latency_us)
+        team = TeamDecision((group, tuple([(m.name, m.seq, m.u_des, m.entry) for m in part]), latency_us))
         record(TEAM, OP_TEAM, ",".join(m.name for m in part), req.seq, req.t, req.x, None, req.dt, team)
 
 

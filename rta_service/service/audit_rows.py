@@ -105,6 +105,9 @@ class RowRing:
             return self._refused(rec, FULL)
         try:  # the fast row (the module docstring: its fields)
             kind, op, agent, seq, t, x, u_des, dt, reply, code, message, at = rec
+            if u_des is None or reply is None:  # a team record, a watchdog's, a refusal: the record path (no raise:
+                self._rows[k & self._mask] = Slow(rec)  # an exception costs microseconds here)
+                return self._woken(pending)
             if x.dtype is not _F64 or u_des.dtype is not _F64 or x.ndim != 1 or u_des.ndim != 1:
                 raise TypeError("not 1-D float64 vectors")  # (None: AttributeError) the record path
             u, values, active, status, fallback, intervening, latency = _REPLY(reply)
@@ -130,6 +133,12 @@ class RowRing:
         if pending >= self._wake_at - 1 and wake is not None and not wake.is_set():  # is_set: a read; set(): a lock
             wake.set()
         return None
+
+    def _woken(self, pending: int) -> None:
+        """put's wake-up of the writer (once ``wake_at`` are pending), for a record put on the record path."""
+        wake = self._wake
+        if pending >= self._wake_at - 1 and wake is not None and not wake.is_set():
+            wake.set()
 
     def _refused(self, rec, why: str) -> str:
         if self._on_drop is not None:
