@@ -456,6 +456,13 @@ def test_team_requests_in_flight_over_zenoh(served):
     r = early.result()
     assert r.replies == {} and set(r.errors) == set(agents)
     assert {e.code for e in r.errors.values()} == {P.E_SEQ}
+    # no service on the key: result() raises the typed error after its retry (sent again), never returns nothing
+    from rta_service.service.client import RTAClient, RTAUnavailable
+
+    with RTAClient(session=c.session, service="nobody", timeout=1.0, retries=1) as none:
+        gone = none.filter_team_send(steps[0], x, 0.05, t=2.0, seq=30)
+        with pytest.raises(RTAUnavailable, match="empty reply set"):
+            gone.result()
 
 
 def test_the_team_program_is_traced_once(fresh, scenario):
