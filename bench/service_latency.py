@@ -15,7 +15,7 @@ rounds: the service's whole time per request, transport included) and, in this p
 writer thread running beside it). Target: the audit costs <= 10 % of the service's time per request.
 
     python bench/service_latency.py [--scenario inspection] [--n 3000]
-    python bench/service_latency.py --audit-only [--rounds 10] [--n 3000] [--no-zenoh] [--baseline DIR]
+    python bench/service_latency.py --audit-only [--rounds 10] [--n 3000] [--no-zenoh] [--baseline DIR] [--audit-team]
 
 Low-latency A/B (``[service] spin_us``, docs/configuration.md; bench/low_latency_ab.py): one agent
 at 1 kHz against services with and without the option, alternating rounds, p50/p99 and the
@@ -295,6 +295,66 @@ def audit_ab_baseline(spec: str, options: dict, n: int, rounds: int, tmpdir: str
             "records_written": written, "target_le_10pct": (med["cpu"]["this"] - off) / off <= 0.10}
 
 
+def audit_ab_team(n: int, rounds: int, tmpdir: str) -> dict:
+    """Team requests in process (the inspection's 5 deputies, msgpack, the vmapped team program
+    compiled first) with the audit log off and on, interleaved rounds: the process's and the deciding
+    thread's CPU per team request, the writer's per team record, and the log replayed. Run it with
+    ``PYTHONPATH=DIR`` to measure an earlier tree the same way (it uses the host's API only)."""
+    from rta_service.service import protocol as P
+    from rta_service.service import replay as RP
+    from rta_service.service.config import AuditSettings, ServiceConfig
+    from rta_service.service.host import ServiceHost
+    from rta_service.service.scenario import load_scenario as load
+
+    sc = load("inspection")
+    hosts = {}
+    for mode in ("off", "on"):
+        cfg = ServiceConfig(scenario="inspection", warmup=False)
+        if mode == "on":
+            cfg.audit = AuditSettings(path=os.path.join(tmpdir, "team-audit.log"))
+        h = ServiceHost(sc, cfg)
+        h.start()
+        h.handle_team_filter(b"{}", None)  # builds its team requests (a refusal), then the program compiles
+        h.team_requests.warmup(sc.initial_state(), float(sc.dt))
+        hosts[mode] = h
+    x, agents = sc.initial_state().tolist(), list(sc.agents)
+    seq = dict.fromkeys(hosts, 0)
+    cpu, deciding, writer = {m: [] for m in hosts}, {m: [] for m in hosts}, []
+    clock = time.pthread_getcpuclockid(hosts["on"].audit._thread.ident)
+    for r in range(rounds):
+        for mode in (("off", "on") if r % 2 == 0 else ("on", "off")):
+            h = hosts[mode]
+            bodies = []
+            for _ in range(n):
+                seq[mode] += 1
+                bodies.append(P.dumps({"v": 1, "seq": seq[mode], "t": float(seq[mode]), "dt": float(sc.dt), "x": x,
+                                       "agents": {a: {"u_des": [0.01, -0.02, 0.0]} for a in agents}}, P.MSGPACK))
+            w0, c0, m0 = time.clock_gettime(clock), time.process_time(), time.thread_time()
+            for b in bodies:
+                ok, _, _ = h.handle_team_filter(b, P.MSGPACK)
+                assert ok
+            m1 = time.thread_time()
+            if mode == "on":
+                h.audit.drain_soon()
+                end = time.monotonic() + 10
+                while h.audit.status()["pending"] and time.monotonic() < end:
+                    time.sleep(0.002)
+                writer.append((time.clock_gettime(clock) - w0) / n * 1e6)
+            cpu[mode].append((time.process_time() - c0) / n * 1e6)
+            deciding[mode].append((m1 - m0) / n * 1e6)
+    for h in hosts.values():
+        h.stop()
+    status, report = RP.replay([os.path.join(tmpdir, "team-audit.log")])
+    med = {k: {m: float(np.median(v[m])) for m in v} for k, v in (("cpu", cpu), ("deciding", deciding))}
+    return {"rounds": rounds, "team_requests_per_round": n, "agents": len(agents),
+            "cpu_us_per_team_request": {m: round(v, 1) for m, v in med["cpu"].items()},
+            "cpu_overhead_fraction": round(med["cpu"]["on"] / med["cpu"]["off"] - 1, 4),
+            "deciding_thread_us_per_team_request": {m: round(v, 1) for m, v in med["deciding"].items()},
+            "writer_us_per_team_request": round(float(np.median(writer)), 1),
+            "replay": {"exit": status, "records": report["records"], "kinds": report["kinds"],
+                       "compared": report["compared"], "identical": report["identical"]}}
+
+
 def record_costs(host, agent, x, u, dt, tmpdir: str, n: int = 5000) -> dict:
     """The audit's own CPU cost per record, apart: the deciding thread's put, and the writer's encode + write."""
     from rta_service.service import audit_format as AF
@@ -412,6 +472,8 @@ def main() -> int:
     ap.add_argument("--inflight", type=int, default=16)
     ap.add_argument("--rounds", type=int, default=10, help="interleaved rounds of the audit A/B")
     ap.add_argument("--audit-only", dest="audit_only", action="store_true", help="run only the audit A/B")
+    ap.add_argument("--audit-team", dest="audit_team", action="store_true",
+                    help="with --audit-only: also team requests in process, audit off and on (5 deputies)")
     ap.add_argument("--no-zenoh", dest="no_zenoh", action="store_true",
                     help="with --audit-only: the in-process A/B only (no served processes)")
     ap.add_argument("--spin-ab", dest="spin_ab", action="store_true",
@@ -466,6 +528,7 @@ def main() -> int:
                    "load_average": os.getloadavg(),
                    "audit_ab_inprocess": audit_ab_inprocess(spec, {"n_agents": 5} if ":" in spec else {}, a.n // a.rounds,
                                                             a.rounds, tmpdir),
+                   "audit_ab_team": audit_ab_team(100, a.rounds, tmpdir) if a.audit_team else None,
                    "audit_ab_baseline": None if not a.baseline else audit_ab_baseline(
                        spec, {"n_agents": 5} if ":" in spec else {}, a.n // a.rounds, a.rounds, tmpdir, a.baseline),
                    "audit_ab_zenoh": None if a.no_zenoh else audit_ab_zenoh(None, spec, main_cfg, a.n // a.rounds,
