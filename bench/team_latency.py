@@ -60,9 +60,10 @@ def serve(cfg_text: str, port: int, root: str | None = None) -> tuple[subprocess
     env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
     if root is not None:
         env["PYTHONPATH"] = os.path.abspath(root)
-    p = subprocess.Popen([sys.executable, "-m", "rta_service.cli", "serve", "--config", f.name,
-                          "--listen", f"tcp/127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                         env=env, cwd=root)
+    with open(f.name + ".log", "w") as log:  # its stderr, shown if it ends before the bench stops it
+        p = subprocess.Popen([sys.executable, "-m", "rta_service.cli", "serve", "--config", f.name,
+                              "--listen", f"tcp/127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=log,
+                             env=env, cwd=root)
     return p, f.name
 
 
@@ -82,10 +83,16 @@ def cpu_s(pid: int) -> float:
 def wait_team_program(c, u: dict, x, dt: float, timeout: float = 600.0) -> float:
     """Team requests until the service's team program decides all of them (it compiles on a thread at
     the first one); returns the seconds it took."""
+    from rta_service.service.client import RTATimeout, RTAUnavailable
+
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
-        c.reset()
-        r = c.filter_team(u, x, dt, t=0.0, seq=0, timeout=30.0)
+        try:
+            c.reset()
+            r = c.filter_team(u, x, dt, t=0.0, seq=0, timeout=30.0)
+        except (RTATimeout, RTAUnavailable):  # e.g. the link dropped while the machine was overloaded: again
+            time.sleep(1.0)
+            continue
         if r.vmapped == len(u):
             return time.monotonic() - t0
         time.sleep(1.0)
@@ -272,12 +279,16 @@ def main(argv: list[str] | None = None) -> int:
         for p, cfg in procs:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
+            else:  # it ended on its own: say how
+                with open(cfg + ".log") as log:
+                    print(f"service {cfg} ended early, rc {p.returncode}:\n{log.read()[-3000:]}", file=sys.stderr)
         for p, cfg in procs:
             try:
                 p.wait(20)
             except subprocess.TimeoutExpired:
                 p.kill()
             os.unlink(cfg)
+            os.unlink(cfg + ".log")
     print(json.dumps(out, indent=2))
     return 0
 
