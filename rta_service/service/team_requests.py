@@ -6,11 +6,8 @@ the full state ``x``) and one entry per agent (``u_des``, optionally its own ``s
     {"v": 1, "seq": 17, "t": 17.0, "dt": 1.0, "x": [31 numbers],
      "agents": {"deputy1": {"u_des": [3 numbers]}, "deputy2": {"u_des": [...], "seq": 40}}}
 
-and the reply holds one entry per named agent, each exactly what a single request of that agent
-would have been answered (a reply object, or an error object ``{"v", "error", "message"}``)::
-
-    {"v": 1, "seq": 17, "agents": {"deputy1": {reply}, "deputy2": {"v": 1, "error": ..., ...}},
-     "vmapped": 1, "latency_us": 310.0}
+and the reply ``{"v", "seq", "agents", "vmapped", "latency_us"}`` one entry per named agent, each
+exactly what a single request of that agent would have been answered (a reply or an error object).
 
 Rules (the single request's, per agent): a bad **shared** part (decoding, ``v``, ``seq``, ``t``,
 ``x``, ``dt``, ``agents``) refuses the whole request with its error code; anything about one agent
@@ -381,17 +378,13 @@ class TeamRequests:
             return False
         rows = self._rows[key]
         idx = [rows[m.name] for m in part]
-        whole = len(idx) == len(names) and idx == self._in_order[key]
-        if whole:  # the request names the whole group in order: its commands are U's rows (one copy)
-            U = np.array([m.u_des for m in part], dtype=np.float64)
-        else:
-            U = np.zeros((len(names), self.host.control_dim))
-            for i, m in zip(idx, part):
-                U[i] = m.u_des
+        whole = len(idx) == len(names) and idx == self._in_order[key]  # the whole group, in order
+        U = np.array([m.u_des for m in part], dtype=np.float64) if whole else np.zeros((len(names), self.host.control_dim))
+        if not whole:
+            U[idx] = [m.u_des for m in part]
         layout = team.filt._packing
         with self._team_locks[key]:  # two team requests on parts of one group share its TeamFilter
-            # each agent's own filter state in (the members not asked for: theirs, and their rows dropped);
-            # np.array of the equal-length rows is one copy (np.stack: 4x that for 64 rows)
+            # each agent's own filter state in (the members not asked for: theirs, their rows dropped); one copy
             team._flat = np.array([self.host.agents[a].rta._flat for a in names], dtype=np.float64)
             try:
                 out = team.decide(req.x, U, req.dt)
@@ -401,9 +394,8 @@ class TeamRequests:
             except Exception:  # noqa: BLE001 - e.g. invalid_input: each agent alone says what it is
                 log.debug("team program refused; deciding alone", exc_info=True)
                 return False
-            # decide leaves the next filter states in a fresh array (team._flat), which the next call
-            # replaces and never writes into: a member's row of it is its state (no copy per agent)
-            states = team._flat if whole else team._flat[idx]
+            # the next states, a fresh array later calls replace and never write into (TeamFilter.decide):
+            states = team._flat if whole else team._flat[idx]  # a member's row of it is its state, uncopied
         ok = self._commands_ok(key, names, idx, out[:, layout.u], layout.m).tolist()
         for j, (m, reply) in enumerate(zip(part, _replies(part, decoded, layout.constraint_names))):
             m.team = names
@@ -486,10 +478,8 @@ class TeamRequests:
 
 
 def _replies(part: list[_Member], d: Any, names: tuple[str, ...]) -> list[dict]:
-    """Member ``j``'s reply from row ``j`` of decoded team output ``d``
-    (:class:`~rta_service.filters.records.DecodedRows`), every row: exactly
-    ``protocol.result_to_reply(seq, result, 0.0)`` of that row's ``FilterResult`` (one pass over
-    the batch's columns, no per-row indexing)."""
+    """Member ``j``'s reply from row ``j`` of decoded team output ``d`` (``DecodedRows``), for every row in
+    one pass over the columns: exactly ``protocol.result_to_reply(seq, result, 0.0)`` of its ``FilterResult``."""
     v, model = P.PROTOCOL_VERSION, P.TRAJECTORY_MODEL_FALLBACK
     replies = [{"v": v, "seq": m.seq, "u": u, "intervening": iv, "active": list(act), "values": dict(zip(names, h)),
                 "status": st, "fallback": fb, "latency_us": 0.0}
