@@ -69,6 +69,15 @@ def test_a_teams_patched_rows_read_back_field_by_field():
         check_patched(L, row)
 
 
+def test_rows_without_phi_leave_only_phi_out():
+    """``rows(out, phi=False)`` (the service's team replies) decodes every other field the same."""
+    L, out, _ = vectors(3)
+    full, lean = L.rows(out), L.rows(out, phi=False)
+    assert full.phi == [[0.75, -0.125]] * 3 and lean.phi is None
+    for field in ("u", "intervening", "active", "h", "status", "fallback", "mode", "trajectory", "finite"):
+        assert getattr(lean, field) == getattr(full, field), field
+
+
 def test_every_offset_is_one_of_the_vector_exactly_once():
     L, out, fb = vectors(None)
     flags = {L._flags.start + i for i in range(len(R.OUTPUT_FLAGS))}

@@ -264,10 +264,12 @@ class PackedLayout:
         )
 
     # -- a team's decision records, every row at once (host) ----------------------
-    def rows(self, out: np.ndarray) -> "DecodedRows":
+    def rows(self, out: np.ndarray, phi: bool = True) -> "DecodedRows":
         """Every row of a team's output ``out`` (one row per agent) decoded at once: numpy over the
         batch and one ``tolist`` per field (a per-row decode costs ~15 µs an agent, most of a
-        64-agent step's host time); Python per row only to name codes and active rows."""
+        64-agent step's host time); Python per row only to name codes and active rows.
+        ``phi=False``: φ is not decoded (``phi`` is None), for callers that read only ``h`` (the
+        service's team replies: about 50 µs of a 64-agent decode)."""
         flags = out[:, self._decoded].tolist()  # per row, in _DECODED's order: intervening, status, fallback, mode, source
         rows, cols = np.nonzero(out[:, self._active] == 1.0)  # every active entry, row by row
         active: list[tuple[str, ...]] = [()] * len(flags)
@@ -282,14 +284,14 @@ class PackedLayout:
                 if ends[i] != ends[i + 1]:
                     active[i] = tuple(named[ends[i]:ends[i + 1]])
         mode = [MODE_NAMES[f[3]] for f in flags]  # a code that is not one raises KeyError, as in result()
-        h, phi = out[:, self._h], out[:, self._phi]
+        h, phis = out[:, self._h], out[:, self._phi]
         finite = np.isfinite(out[:, self.u]).all(axis=1) & np.isfinite(h).all(axis=1)
         return DecodedRows(
             u=out[:, self.u].tolist(),
             intervening=[f[0] == 1.0 for f in flags],
             active=active,
             h=h.tolist(),
-            phi=None if np.array_equal(h, phi) else phi.tolist(),  # φ defaults to h (NaN rows: listed)
+            phi=None if not phi or np.array_equal(h, phis) else phis.tolist(),  # φ defaults to h (NaN rows: listed)
             status=[S.STATUS_NAMES[f[1]] for f in flags],
             fallback=[md if f[2] == 1.0 else None for md, f in zip(mode, flags)],
             mode=mode,

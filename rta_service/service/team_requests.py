@@ -390,7 +390,7 @@ class TeamRequests:
                 out = team.decide(req.x, U, req.dt)
                 if not whole:
                     out = out[idx]  # the members' rows, in their order
-                decoded = layout.rows(out)
+                decoded = layout.rows(out, phi=False)  # replies carry h only
             except Exception:  # noqa: BLE001 - e.g. invalid_input: each agent alone says what it is
                 log.debug("team program refused; deciding alone", exc_info=True)
                 return False
