@@ -191,6 +191,24 @@ def test_a_record_that_is_not_one_is_counted_dropped_and_the_rest_written(tmp_pa
     assert [r["seq"] for r in lf.records] == [1] and lf.dropped == {"record": 1}  # its third entry, as an agent
 
 
+def test_a_dropped_team_record_is_counted_for_each_member(tmp_path, monkeypatch):
+    """A team record lost to a full queue names every member whose decision it held (the next block's
+    ``dropped`` map, replay's gap report), not the members' joined names; the total counts one record."""
+    from rta_service.service import audit as A
+
+    monkeypatch.setattr(A, "MAX_PENDING", 4)  # a small ring, so a few puts fill it (the writer is not started)
+    path = str(tmp_path / "t.log")
+    log = AuditLog(AuditSettings(path=path, flush_records=10**4, flush_ms=60000), {"test": True})
+    for i in range(1, 5):
+        assert log.put(_decision(i)) is None
+    team = (F.TEAM, F.OP_TEAM, "c1,c2,c3", 9, 0.0, np.zeros(7), None, 0.05, None, None, None, 1.5e9)
+    assert log.put(team) == R.FULL
+    log.close()
+    assert log.status()["dropped"] == 1 and "audit queue full" in log.status()["last_error"]
+    lf = F.read_log(path)
+    assert [r["seq"] for r in lf.records] == [1, 2, 3, 4] and lf.dropped == {"c1": 1, "c2": 1, "c3": 1}
+
+
 def test_a_started_host_freezes_its_start_up_objects_until_it_stops():
     sc = make_scenario()
     host = H.ServiceHost(sc, ServiceConfig(scenario="rta_service.service.demo:make_scenario", filter_kind="demo"))

@@ -133,9 +133,8 @@ class AuditLog:
 
     def _refused(self, rec, why: str) -> None:
         """The ring did not keep ``rec``: counted dropped, with why."""
-        agent = str(rec[2]) if type(rec) is tuple and len(rec) > 2 else "?"
-        self._drop({agent: 1}, "audit log closed" if why == R.CLOSED else f"audit queue full ({MAX_PENDING} records)"
-                   if why == R.FULL else f"not an audit record: {rec!r:.100}")
+        self._drop(_by_agent([rec]), "audit log closed" if why == R.CLOSED else f"audit queue full ({MAX_PENDING} records)"
+                   if why == R.FULL else f"not an audit record: {rec!r:.100}", count=1)
 
     def drain_soon(self) -> None:
         """Wake the writer now (as ``flush_records`` pending would): benches and tests that wait for a write."""
@@ -169,9 +168,9 @@ class AuditLog:
         self._closed = self._ring.closed = True
         if self._thread.is_alive():  # stuck in a write (a hung disk): shut down anyway, the rest counted as lost
             rows, lost = self._ring.take(final=True)
-            left = collections.Counter(r[2] for r in rows)
+            left = _by_agent(rows)
             left.update({"?": lost} if lost else {})
-            self._drop(dict(left), f"the writer did not finish within {CLOSE_TIMEOUT_S:g} s", count=sum(left.values()))
+            self._drop(dict(left), f"the writer did not finish within {CLOSE_TIMEOUT_S:g} s", count=len(rows) + lost)
             return
         self._write_pending(final=True)  # never started, or a record that came in after the writer's last drain
         self._close_file()
@@ -210,7 +209,7 @@ class AuditLog:
         try:
             payload = R.columns(recs, range(first, first + len(recs)))  # one column a field: C loops
         except Exception as exc:  # noqa: BLE001 - a record that is not one (a caller's bug): counted, never silent
-            self._drop(dict(collections.Counter(str(r[2]) if len(r) > 2 else "?" for r in recs)),
+            self._drop(dict(_by_agent(recs)),
                        f"a block could not be encoded: {type(exc).__name__}: {exc}", count=len(recs))
             with self._drop_lock:
                 self._drops_unreported.update(drops)
@@ -219,7 +218,7 @@ class AuditLog:
         payload.update(kind="block", instance=instance, replica=replica, dropped=drops)
         block = F.frame(payload)
         if not self._write(block, instance, replica, first):
-            failed = collections.Counter(r[2] for r in recs)
+            failed = _by_agent(recs)
             failed.update(drops)  # the drops this block was to report are reported by the next one
             self._drop(dict(failed), self.last_error or "write failed", count=len(recs))
             return
@@ -321,6 +320,18 @@ class AuditLog:
                 self._last_warned = now
         if warn:
             log.warning("audit log %s: %d record(s) dropped (%d in all): %s", self.path, n, self.dropped, reason)
+
+
+def _by_agent(recs) -> collections.Counter:
+    """Lost records by agent, for the status and the next block's ``dropped`` map (replay's gap report):
+    a team record (its agent field the members' names joined by commas) counts once for each member,
+    whose decisions were all lost with it; anything else once under its agent ("?" if it has none)."""
+    out: collections.Counter = collections.Counter()
+    for r in recs:  # a record tuple, or the writer's row of one (a fast row or a Slow: kind first, agent third)
+        whole = isinstance(r, tuple) and len(r) > 2
+        agent = str(r[2]) if whole else "?"
+        out.update(agent.split(",") if whole and r[0] == F.TEAM else (agent,))
+    return out
 
 
 def header_for(cfg, scenario, agents: list[str], version: str) -> dict:
