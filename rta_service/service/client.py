@@ -117,9 +117,10 @@ class PendingTeamReply:
     (the client's retries and errors as :meth:`RTAClient.filter_team`) and checks it. Read once."""
 
     def __init__(self, client: "RTAClient", key: str, payload: bytes, agents: list[str], timeout: float,
-                 encoding: Any, replies: Any):
+                 encoding: Any, replies: Any, seqs: tuple[int, dict] | None = None):
         self._client, self._key, self._payload, self.agents = client, key, payload, agents
         self._timeout, self._encoding, self._replies = timeout, encoding, replies
+        self._seqs = seqs  # (the request's seq, agent -> the seq sent for it): what the reply must echo
 
     def result(self) -> TeamReply:
         replies, self._replies = self._replies, None
@@ -127,7 +128,7 @@ class PendingTeamReply:
             raise RuntimeError("this team request's result() was already read")
         c = self._client
         out, enc, att = c._query(self._key, self._payload, self._timeout, self._encoding, sent=replies)
-        return c._team_reply(out, enc, att, self.agents)
+        return c._team_reply(out, enc, att, self.agents, self._seqs)
 
 
 def _decider(attachment: bytes | None) -> tuple[str | None, int | None]:
@@ -142,6 +143,15 @@ def _decider(attachment: bytes | None) -> tuple[str | None, int | None]:
         return None, None
     ok = isinstance(zid, str) and type(term) is int
     return (zid, term) if ok else (None, None)
+
+
+def _check_seq(got: int, sent: int, what: str) -> None:
+    """A reply must echo the seq of the request it answers (docs/protocol.md "Python"): one that does not
+    answers another request, and its command is never handed on (Zenoh's per-query channel is what
+    matches them; this is the fail-closed backstop)."""
+    if got != sent:
+        raise P.ProtocolError(P.E_SEQ, f"{what}: the reply's seq {got} is not the request's seq {sent} "
+                                       "(a reply to another request: not applied)")
 
 
 def _attachment(sample: Any) -> bytes | None:
@@ -321,12 +331,17 @@ class RTAClient:
             self._seq[agent] = seq
         t = time.time() if t is None else float(t)
         body = P.encode_filter_request(seq, t, x, u_des, dt, self.encoding)
-        return self.filter_raw(agent, body, timeout=timeout)
+        return self.filter_raw(agent, body, timeout=timeout, seq=seq)
 
-    def filter_raw(self, agent: str, payload: bytes, timeout: float | None = None, encoding=None) -> FilterReply:
-        """Send a pre-encoded request body (tests use it to send malformed requests)."""
+    def filter_raw(self, agent: str, payload: bytes, timeout: float | None = None, encoding=None,
+                   seq: int | None = None) -> FilterReply:
+        """Send a pre-encoded request body (tests use it to send malformed requests). ``seq``: the seq
+        the body carries, when known: a reply with another seq raises ProtocolError (``seq_regression``)."""
         out, enc, att = self._query(self.keys.filter(agent), payload, self.timeout if timeout is None else timeout, encoding)
-        return FilterReply.from_message(self._decode(out, enc), att)
+        reply = FilterReply.from_message(self._decode(out, enc), att)
+        if seq is not None:
+            _check_seq(reply.seq, int(seq), f"agent {agent!r}")
+        return reply
 
     def filter_team(self, u_des: dict, x, dt: float, t: float | None = None, seq: int | None = None,
                     seqs: dict | None = None, timeout: float | None = None) -> TeamReply:
@@ -351,29 +366,36 @@ class RTAClient:
         t = time.time() if t is None else float(t)
         msg = team_request(int(seq), t, x, u_des, dt, seqs)
         body = P.dumps(msg, self.encoding)
-        return self.filter_team_raw_send(body, list(u_des), timeout=timeout)
+        sent = (int(seq), {a: int(seqs.get(a, seq)) for a in u_des})
+        return self.filter_team_raw_send(body, list(u_des), timeout=timeout, seqs=sent)
 
     def filter_team_raw(self, payload: bytes, agents: list[str], timeout: float | None = None, encoding=None) -> TeamReply:
         """Send a pre-encoded team request body; ``agents``: those the reply must answer (fail closed)."""
         return self.filter_team_raw_send(payload, agents, timeout, encoding).result()
 
     def filter_team_raw_send(self, payload: bytes, agents: list[str], timeout: float | None = None,
-                             encoding=None) -> "PendingTeamReply":
-        """:meth:`filter_team_raw` without waiting (see :meth:`filter_team_send`)."""
+                             encoding=None, seqs: tuple[int, dict] | None = None) -> "PendingTeamReply":
+        """:meth:`filter_team_raw` without waiting (see :meth:`filter_team_send`). ``seqs``: ``(seq,
+        {agent: its seq})`` the body carries, when known: the reply must echo them (ProtocolError)."""
         timeout = self.timeout if timeout is None else timeout
         key = self.keys.team_filter
         return PendingTeamReply(self, key, payload, list(agents), timeout, encoding,
-                                self._send(key, payload, timeout, encoding))
+                                self._send(key, payload, timeout, encoding), seqs)
 
-    def _team_reply(self, out: bytes, enc: Any, att: bytes | None, agents: list[str]) -> TeamReply:
+    def _team_reply(self, out: bytes, enc: Any, att: bytes | None, agents: list[str],
+                    seqs: tuple[int, dict] | None = None) -> TeamReply:
         obj = self._decode(out, enc)
         entries = parse_team_reply(obj, agents)  # every entry checked as parse_reply does (fail closed)
+        if seqs is not None:
+            _check_seq(int(obj["seq"]), seqs[0], "team request")
         replica, term = _decider(att)
         replies, errors = {}, {}
         for a, e in entries.items():
             if "error" in e:
                 errors[a] = RTARequestError(e["error"], str(e.get("message", "")))
             else:
+                if seqs is not None:
+                    _check_seq(e["seq"], seqs[1][a], f"team entry {a!r}")
                 replies[a] = FilterReply._checked(e, replica, term)
         return TeamReply(int(obj["seq"]), replies, errors, int(obj.get("vmapped", 0)), float(obj.get("latency_us", 0.0)),
                          obj, replica, term)
