@@ -107,7 +107,8 @@ class Run:
 
         self.host = ServiceHost(load_scenario(cfg.scenario, cfg.scenario_options), cfg)
         self.last_reply: dict[str, dict] = {}
-        self._teams = None  # the host's TeamRequests, built at the run's first team record
+        self._teams = None  # this replay's one TeamRequests over self.host (not the host's lazy own: replay
+        # never serves a team request), built at the run's first team record and kept for the run
 
     def records(self):
         for f in self.files:
