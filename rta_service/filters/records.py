@@ -301,7 +301,7 @@ class PackedLayout:
 
     def results(self, out: np.ndarray) -> list[FilterResult]:
         """The :class:`FilterResult` of every row of ``out`` (what :meth:`result` gives row by row)."""
-        d = self.rows(out)
+        d = self.rows(out, phi=True)  # φ decoded: None here means "φ equals h" (not "not decoded", DecodedRows.phi)
         names = self.constraint_names
         phis = d.h if d.phi is None else d.phi
         U = np.array(out[:, self.u])  # one copy; each result's ``u`` is its row of it
@@ -317,8 +317,13 @@ class PackedLayout:
 
 class DecodedRows(NamedTuple):
     """A team's output decoded over the batch (:meth:`PackedLayout.rows`): one list per field, one
-    entry per row, Python values (``u``, ``h``, ``phi``: lists of floats; ``phi`` None when it equals
-    ``h`` in every row; ``finite``: the row's ``u`` and ``h`` hold no NaN/inf)."""
+    entry per row, Python values (``u``, ``h``, ``phi``: lists of floats; ``finite``: the row's ``u``
+    and ``h`` hold no NaN/inf).
+
+    ``phi`` None has two meanings, told apart only by the call: from ``rows(out, phi=False)`` φ was
+    not decoded at all (it may differ from ``h``: never read it as ``h``); from ``rows(out)``
+    (``phi=True``) φ equals ``h`` in every row. So only a caller that asked for φ may take None as
+    "φ is h" (:meth:`PackedLayout.results` does)."""
 
     u: list
     intervening: list
