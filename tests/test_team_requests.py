@@ -20,7 +20,7 @@ from rta_service.service import replay as R
 from rta_service.service.config import AuditSettings, ServiceConfig
 from rta_service.service.host import ServiceHost
 from rta_service.service.scenario import load_scenario
-from rta_service.service.team_requests import OP_TEAM, TeamRequests, parse_team_reply
+from rta_service.service.team_requests import TeamRequests, parse_team_reply
 
 COMPARED = ("u", "values", "active", "status", "fallback", "intervening")
 DT = 1.0
@@ -373,8 +373,8 @@ def test_team_decisions_are_audited_as_team_records_and_replay_recomputes_them(s
     teams = [r for r in recs if r["kind"] == F.TEAM]  # one a team program call, its members in the request's order
     assert [len(r["team"]["agents"]) for r in teams] == [5, 5, 4, 5] and report["differences"] == []
     assert [m["agent"] for m in teams[2]["team"]["agents"]] == [a for a in scenario.agents if a != "deputy5"]
-    assert not [r for r in recs if r["op"] == OP_TEAM and r["kind"] == F.DECIDE]  # none decided alone here
-    assert [r["kind"] for r in recs if r["op"] == OP_TEAM and r["agent"] == "deputy5"].count(F.FAIL_SAFE) == 1
+    assert not [r for r in recs if r["op"] == F.OP_TEAM and r["kind"] == F.DECIDE]  # none decided alone here
+    assert [r["kind"] for r in recs if r["op"] == F.OP_TEAM and r["agent"] == "deputy5"].count(F.FAIL_SAFE) == 1
     assert report["compared"] >= 19 + 4 + 1
 
 

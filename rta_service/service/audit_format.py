@@ -65,7 +65,7 @@ KINDS = (DECIDE, RETRY, FAIL_SAFE, WATCHDOG, RESET, REFUSED, TEAM)
 
 # The ops a record came from (its "op"): which message was answered.
 OP_FILTER, OP_DESIRED, OP_WATCHDOG, OP_RESET = "filter", "desired", "watchdog", "reset"
-OP_TEAM = "team"  # a team request (team_requests.OP_TEAM)
+OP_TEAM = "team"  # a team request's records (team_requests records its decisions under it)
 
 # The fields of a record, in this order (format 1: its wire array; format 2: the columns; docs/audit.md, "Format").
 FIELDS = ("kind", "record", "op", "agent", "seq", "t", "at", "dt", "x", "u_des", "u", "values", "active", "status",

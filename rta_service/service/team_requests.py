@@ -51,7 +51,6 @@ from rta_service.service.fail_safe import control_bounds
 log = logging.getLogger("rta_service.service")
 
 _PLAIN_NUMBERS = frozenset((float, int))  # exact types, as protocol.get_vector checks (bool is not a number)
-OP_TEAM = "team"  # the audit records' op for a team request's decisions
 AGENTS_MAX = 4096  # entries a team request may name (more: the whole request is out_of_range)
 FALLBACK_NONFINITE = "nonfinite"  # the fallback of a fail-safe answered for a non-finite u_des
 
@@ -101,10 +100,9 @@ def team_request(seq: int, t: float, x, u_des: dict, dt: float, seqs: dict | Non
             "x": np.asarray(x, dtype=np.float64).ravel().tolist(), "dt": float(dt), "agents": agents}
 
 
-def parse_team_reply(obj: Any, agents, check_replies: bool = True) -> dict:
+def parse_team_reply(obj: Any, agents) -> dict:
     """Check a team reply (client side): every agent asked for is there, each entry a reply that
-    :func:`protocol.parse_reply` accepts (``check_replies=False``: the caller checks them itself) or
-    an error object. Returns ``{agent: entry}``; raises ProtocolError (fail closed: a missing agent or
+    :func:`protocol.parse_reply` accepts or an error object. Returns ``{agent: entry}``; raises ProtocolError (fail closed: a missing agent or
     a malformed command is never handed on)."""
     P.check_version(obj)
     P.get_int(obj, "seq")
@@ -122,7 +120,7 @@ def parse_team_reply(obj: Any, agents, check_replies: bool = True) -> dict:
                 raise P.ProtocolError(P.E_TYPE, f"team reply entry {a!r}: 'error' must be a code")
             out[a] = entry
         else:
-            out[a] = P.parse_reply(entry) if check_replies else entry
+            out[a] = P.parse_reply(entry)
     return out
 
 
@@ -238,7 +236,7 @@ class TeamRequests:
     def _refuse(self, req, code: str, message: str, enc: str) -> tuple[bool, bytes, str]:
         self.host.service_errors[code] += 1
         names = ",".join(req.entries) if req is not None else "*"
-        self.host._record(AF.REFUSED, OP_TEAM, names, code=code, message=message)
+        self.host._record(AF.REFUSED, AF.OP_TEAM, names, code=code, message=message)
         return False, P.error_payload(code, message, enc), enc
 
     def _serve(self, req: TeamRequest, payload: bytes, t0: float) -> tuple[dict, int]:
@@ -311,7 +309,7 @@ class TeamRequests:
         if rt is None:
             msg = f"agent {name!r} is not served here (agents: {', '.join(host.agent_names)})"
             host.service_errors[P.E_UNKNOWN_AGENT] += 1
-            host._record(AF.REFUSED, OP_TEAM, name, req.seq, req.t, req.x, None, req.dt,
+            host._record(AF.REFUSED, AF.OP_TEAM, name, req.seq, req.t, req.x, None, req.dt,
                          code=P.E_UNKNOWN_AGENT, message=msg)
             return _error_entry(P.E_UNKNOWN_AGENT, msg)
         seq, u_des = req.seq, None
@@ -328,7 +326,7 @@ class TeamRequests:
                 return _Member(name, rt, seq, np.asarray(raw["u_des"], dtype=np.float64), nonfinite=exc.message)
         except P.ProtocolError as exc:
             rt.count_error(exc.code)
-            host._record(AF.REFUSED, OP_TEAM, name, seq, req.t, req.x, u_des, req.dt, code=exc.code, message=exc.message)
+            host._record(AF.REFUSED, AF.OP_TEAM, name, seq, req.t, req.x, u_des, req.dt, code=exc.code, message=exc.message)
             return _error_entry(exc.code, f"agents.{name}: {exc.message}")
         return _Member(name, rt, seq, u_des)
 
@@ -339,12 +337,12 @@ class TeamRequests:
             cached = m.rt.replay_or_check(m.seq, req.t, payload, now)
         except P.ProtocolError as exc:
             m.rt.count_error(exc.code)
-            self.host._record(AF.REFUSED, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt,
+            self.host._record(AF.REFUSED, AF.OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt,
                               code=exc.code, message=exc.message)
             m.entry = _error_entry(exc.code, f"agents.{m.name}: {exc.message}")
             return False
         if cached is not None:
-            self.host._record(AF.RETRY, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, cached)
+            self.host._record(AF.RETRY, AF.OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, cached)
             m.entry = cached
             return False
         return True
@@ -424,7 +422,7 @@ class TeamRequests:
             reply = self.host.decide(m.rt, m.seq, req.x, m.u_des, req.dt)
         except P.ProtocolError as exc:  # invalid_input
             m.rt.count_error(exc.code)
-            self.host._record(AF.REFUSED, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt,
+            self.host._record(AF.REFUSED, AF.OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt,
                               code=exc.code, message=exc.message)
             return _error_entry(exc.code, f"agents.{m.name}: {exc.message}")
         if not self._command_ok(m.rt, reply["u"]):
@@ -458,7 +456,7 @@ class TeamRequests:
             rt.requests += 1
             rt.fallbacks += 1
             rt.interventions += 1
-            host._record(AF.FAIL_SAFE, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, m.entry,
+            host._record(AF.FAIL_SAFE, AF.OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, m.entry,
                          code=P.E_NONFINITE, message=m.nonfinite)
             return
         reply = m.entry
@@ -474,7 +472,7 @@ class TeamRequests:
         rt.latencies.append(lat)
         rt.last_reply = reply
         if m.team is None:  # a team program's decisions: the group's one team record (AF.put_team_records)
-            host._record(AF.DECIDE, OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, reply)
+            host._record(AF.DECIDE, AF.OP_TEAM, m.name, m.seq, req.t, req.x, m.u_des, req.dt, reply)
 
 
 def _replies(part: list[_Member], d: Any, names: tuple[str, ...]) -> list[dict]:
