@@ -102,8 +102,8 @@ def team_request(seq: int, t: float, x, u_des: dict, dt: float, seqs: dict | Non
 
 def parse_team_reply(obj: Any, agents) -> dict:
     """Check a team reply (client side): every agent asked for is there, each entry a reply that
-    :func:`protocol.parse_reply` accepts or an error object. Returns ``{agent: entry}``; raises ProtocolError (fail closed: a missing agent or
-    a malformed command is never handed on)."""
+    :func:`protocol.parse_reply` accepts or an error object. Returns ``{agent: entry}``; raises
+    ProtocolError (fail closed: a missing agent or a malformed command is never handed on)."""
     P.check_version(obj)
     P.get_int(obj, "seq")
     got = obj.get("agents")
