@@ -126,9 +126,9 @@ class AuditLog:
 
     # ------------------------------------------------------------------ the hot path
     def put(self, rec: Record) -> None:
-        """Copy one record into the queue's next row (never blocks, never raises, takes no lock). An
-        instance's ``put`` is its ring's (:meth:`~rta_service.service.audit_rows.RowRing.put`, bound
-        in ``__init__``); this is its description, and what a subclass would call."""
+        """Copy one record into the queue's next row (never blocks, never raises, takes no lock). Never
+        called on an instance: ``__init__``'s instance attribute ``self.put = self._ring.put``
+        (:meth:`~rta_service.service.audit_rows.RowRing.put`) shadows it; this is its description."""
         self._ring.put(rec)
 
     def _refused(self, rec, why: str) -> None:

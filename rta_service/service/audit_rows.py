@@ -188,11 +188,6 @@ class RowRing:
 _PACKERS: dict[int, struct.Struct] = {}  # "<nd" by length: a row's u and values as little-endian float64 bytes
 _INTERNED: dict[tuple, tuple] = {}  # name tuples (active rows, values' names): one object a distinct tuple
 INTERNED_MAX = 4096  # beyond this many distinct tuples, a row keeps its own
-
-
-_PACKERS: dict[int, struct.Struct] = {}  # "<nd" by length: a row's u and values as little-endian float64 bytes
-_INTERNED: dict[tuple, tuple] = {}  # name tuples (active rows, values' names): one object a distinct tuple
-INTERNED_MAX = 4096  # beyond this many distinct tuples, a row keeps its own
 _REPLY = operator.itemgetter("u", "values", "active", "status", "fallback", "intervening", "latency_us")
 
 

@@ -558,7 +558,6 @@ def fail_safe_reply(seq: int, u, reason: str, latency_us: float = 0.0, stale: li
 
 
 _REPLY_FIELD_SET = frozenset(REPLY_FIELDS)
-_FLOAT_TYPE = frozenset((float,))  # exact: an int (maybe beyond float64) takes get_vector's check
 _STR_TYPE = frozenset((str,))
 _VALUE_TYPES = frozenset((float, int, type(None)))  # a constraint value's usual exact types (bool is not one)
 
@@ -578,7 +577,7 @@ def parse_reply(obj: Any) -> dict:
         raise ProtocolError(E_TYPE, f"reply field 'u' must be a non-empty array of numbers, got {show(u)}")
     # the usual command (plain floats, a finite sum: every entry finite) in one C-level pass;
     # anything else (an int, a NaN, a sum that overflows) by get_vector's full check
-    if not (_FLOAT_TYPE.issuperset(map(type, u)) and math.isfinite(sum(u))):
+    if not (_FLOATS_ONLY.issuperset(map(type, u)) and math.isfinite(sum(u))):
         get_vector(obj, "u", len(u))  # every entry a finite number
     if type(obj["intervening"]) is not bool:
         raise ProtocolError(E_TYPE, f"reply field 'intervening' must be true or false, got {show(obj['intervening'])}")
