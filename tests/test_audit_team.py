@@ -122,7 +122,8 @@ def test_a_served_team_request_replays_with_no_difference(team_log):
     assert report["differences"] == [] and report["gaps"] == [] and report["kinds"][F.TEAM] >= 8
     recs = F.read_log(team_log["path"]).records
     teams = [r for r in recs if r["kind"] == F.TEAM]
-    # the last 8 team program calls: the six steps, the pair, the mixed one (the retry decided nothing)
+    # the 7 team program calls before the last two (the mixed one, the raw request; its exact retry decided
+    # nothing): the six steps and the pair, one a reply in team_log["replies"]
     for (seq, order, reply), rec in zip(team_log["replies"], teams[-9:-2]):
         assert rec["seq"] == seq and [m["agent"] for m in rec["team"]["agents"]] == order  # the request's order
         assert rec["team"]["group"] == AGENTS and rec["agent"] == ",".join(order)
