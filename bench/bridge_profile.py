@@ -113,9 +113,10 @@ def _warm_spin_offboard_loop(lead: float):
     """Experiment: Bridge._offboard_loop that, ``lead`` s before the next setpoint is expected (the last
     one's arrival + the mean of the last intervals), runs the decision's pure steps on the last setpoint
     (parse, desired acceleration, the desired's JSON) and then busy-polls its socket up to 2 leads."""
+    from rta_mavlink import commands as C
     from rta_mavlink import setpoints as S
 
-    def loop(self):
+    def loop(self):  # Bridge._offboard_loop's dispatch, every branch of it (keep them in step), plus the warm-up
         next_tick = time.monotonic() + self.period
         last_at, interval, warm_at, last_raw = None, None, None, None
         while not self._stop.is_set():
@@ -150,6 +151,8 @@ def _warm_spin_offboard_loop(lead: float):
                     self._on_setpoint(msg, clock())
                     if interval is not None and 4 * lead < interval < 1.0:
                         warm_at = last_at + interval - lead
+                elif self.options.filter_setpoints and C.policed(msg.get_type()):
+                    self._on_command(msg)  # policed commands are checked here too, never forwarded unchecked
                 elif self.autopilot.forward(msg):
                     self.counters.forwarded["offboard->autopilot"] += 1
             now = time.monotonic()
