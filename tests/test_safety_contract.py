@@ -20,9 +20,11 @@ NAN = float("nan")
 
 
 def contract_table() -> dict[str, dict[str, str]]:
-    """The rows of docs/safety.md's table, by row id."""
+    """The rows of docs/safety.md's table (its section "## The table", up to the next heading), by row id."""
     lines = (ROOT / "docs" / "safety.md").read_text().splitlines()
-    rows = [ln for ln in lines if ln.startswith("| ") and not ln.startswith("| row ")]
+    start = lines.index("## The table")
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    rows = [ln for ln in lines[start:end] if ln.startswith("| ") and not ln.startswith("| row ")]
     header = ["row", "filter", "failure", "action", "status", "fallback", "mode", "test"]
     table = {}
     for ln in rows:
