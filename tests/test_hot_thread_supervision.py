@@ -32,8 +32,11 @@ from rta_service.service.spin_wait import RESTARTS
 from service_procs import ep, free_port
 
 SC = make_scenario()
+# The clients' timeout is longer than both: a query left hanging at the break (not finished when its
+# channel goes) would cost a timeout, and the test
+TIMEOUT_S = 2.0
 RECOVER_S = 1.0  # from the break to the first answered query (the restart itself takes milliseconds)
-FAIL_OVER_S = 3.0  # from the break to the standby's first answer (restarts spent, tokens withdrawn, promotion)
+FAIL_OVER_S = 1.5  # from the break to the standby's first answer (restarts spent, tokens withdrawn, promotion)
 
 
 class _BreakingReceive:
@@ -41,8 +44,12 @@ class _BreakingReceive:
 
     def __init__(self, queryable, breaks: dict, transport):
         # the queryable kept: dropping it would undeclare it (its channel closes)
-        self.queryable, self.handler, self._channel = queryable, self, queryable.handler
+        self.queryable, self._channel = queryable, queryable.handler
         self._breaks, self._transport = breaks, transport
+
+    @property
+    def handler(self):  # not an attribute: a cycle would keep the channel (and its queries) until the GC runs
+        return self
 
     def _check(self):
         if self._breaks.get(self._transport, 0) > 0:
@@ -107,15 +114,19 @@ def _status_of(client: RTAClient, zid: str) -> dict:
 
 
 def _break(requests: _Requests, breaks: dict, transport, n: int):
-    """Arm ``n`` receive failures, then wake the thread (blocked in the channel's recv) with one query:
-    it answers it, and its next receive raises."""
+    """Arm ``n`` receive failures, then wake the thread with one query: blocked in the channel's recv,
+    it answers it and its next receive raises; still in its spin after the last query, it raises at
+    once (and that query may find no queryable)."""
     breaks[transport] = n
-    assert requests.send().status == "ok"
+    try:
+        requests.send()
+    except RTAError:
+        pass
 
 
 def test_a_broken_receive_is_restarted_and_filter_queries_are_answered_again(breaks):
     server, port = _server("hotrestart")
-    client = RTAClient(connect=[ep(port)], service="hotrestart", timeout=0.5)
+    client = RTAClient(connect=[ep(port)], service="hotrestart", timeout=TIMEOUT_S)
     try:
         client.wait_ready(10.0)
         requests = _Requests(client)
@@ -142,7 +153,7 @@ def test_past_its_restarts_a_replica_hands_over_to_the_standby(breaks):
     ``rta-service health --zid``."""
     leader, port_a = _server("hotfail")
     standby, port_b = _server("hotfail", connect=[port_a])
-    client = RTAClient(connect=[ep(port_a), ep(port_b)], service="hotfail", timeout=0.5)
+    client = RTAClient(connect=[ep(port_a), ep(port_b)], service="hotfail", timeout=TIMEOUT_S)
     try:
         client.wait_ready(10.0)
         requests = _Requests(client)
@@ -172,7 +183,7 @@ def test_a_lone_replica_that_gives_up_withdraws_its_token(breaks):
     """No standby: the token goes (clients see the service unavailable, not a silent one), the status
     still answers and says why, and the service still stops cleanly."""
     server, port = _server("hotlone")
-    client = RTAClient(connect=[ep(port)], service="hotlone", timeout=0.5)
+    client = RTAClient(connect=[ep(port)], service="hotlone", timeout=TIMEOUT_S)
     try:
         client.wait_ready(10.0)
         requests = _Requests(client)
@@ -196,7 +207,7 @@ def test_a_channel_closed_while_the_service_runs_is_a_failure_and_restarted():
     """Only the transport's own close ends the thread quietly: a filter queryable undeclared under a
     running service (its channel closed) is restarted like a receive error."""
     server, port = _server("hotclosed")
-    client = RTAClient(connect=[ep(port)], service="hotclosed", timeout=0.5)
+    client = RTAClient(connect=[ep(port)], service="hotclosed", timeout=TIMEOUT_S)
     try:
         client.wait_ready(10.0)
         requests = _Requests(client)
@@ -218,7 +229,7 @@ def test_a_replica_whose_thread_fails_while_it_starts_never_leads(monkeypatch):
     always = {"any": 10**6}
     monkeypatch.setattr(ZT.ZenohTransport, "_declare_hot", lambda self, s: _BreakingReceive(real(self, s), always, "any"))
     server, port = _server("hotstart")
-    client = RTAClient(connect=[ep(port)], service="hotstart", timeout=0.5)
+    client = RTAClient(connect=[ep(port)], service="hotstart", timeout=TIMEOUT_S)
     try:
         with pytest.raises(RTAUnavailable):
             client.wait_ready(1.0)  # a lone peer leads 0.2 s after its first link: this one never does
@@ -259,14 +270,16 @@ def test_the_restart_budget_is_counted_within_its_window(clock_step_s, healthy):
     failures, gave_up = {"n": 5}, []
     breaks: dict = {}
 
-    def declare():
-        return _BreakingReceive(session.declare_queryable(HOT_KEY, zenoh.handlers.FifoChannel(8)), breaks, "t")
+    def declare(broken: int = 0):
+        key = object()  # each queryable its own breaks (dropping an old one's queue must not take the new one's)
+        breaks[key] = broken
+        return _BreakingReceive(session.declare_queryable(HOT_KEY, zenoh.handlers.FifoChannel(8)), breaks, key)
 
     def redeclare(old):
         old.undeclare()
-        breaks["t"] = 1 if failures["n"] > 0 else 0  # the new queryable's first receive breaks too, while any are left
-        failures["n"] -= breaks["t"]
-        return declare()
+        broken = 1 if failures["n"] > 0 else 0  # the new queryable's first receive breaks too, while any are left
+        failures["n"] -= broken
+        return declare(broken)
 
     def handle(query):
         query.reply(query.key_expr, b"decided")
@@ -274,8 +287,9 @@ def test_the_restart_budget_is_counted_within_its_window(clock_step_s, healthy):
             failures["n"] -= 1
             raise _Panic("a panic out of reply")
 
-    hot = HotDecider(redeclare, handle, 0.0, closing=lambda: False, give_up=gave_up.append, clock=_Clock(clock_step_s))
-    t = threading.Thread(target=hot.run, args=(declare(),), daemon=True)
+    hot = HotDecider(declare(), redeclare, handle, 0.0, closing=lambda: False, give_up=gave_up.append,
+                     clock=_Clock(clock_step_s))
+    t = threading.Thread(target=hot.run, daemon=True)
     t.start()
     try:
         t0 = time.monotonic()
@@ -301,3 +315,4 @@ def test_the_restart_budget_is_counted_within_its_window(clock_step_s, healthy):
     finally:
         session.close()
         t.join(5.0)
+

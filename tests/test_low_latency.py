@@ -301,4 +301,6 @@ def test_a_receive_error_that_is_not_the_close_is_logged(monkeypatch, caplog):
     assert ended_badly == []
     (record,) = [r for r in caplog.records if r.name == "rta_service.service"]
     assert record.levelno == logging.ERROR and "receiving a query failed" in record.getMessage()
-    assert isinstance(record.exc_info[1], RuntimeError) and "the receive broke" in str(record.exc_info[1])
+    # the traceback as text: a record that kept it would keep the channel's frames (spin_wait.HotDecider)
+    assert record.exc_info is None and "RuntimeError: the receive broke" in record.getMessage()
+    assert "Traceback (most recent call last)" in record.getMessage()

@@ -52,6 +52,32 @@ def channel_closed(exc: BaseException) -> bool:
     return str(exc) == CLOSED_MESSAGE
 
 
+def _log_error(message: str, exc: BaseException) -> None:
+    """``message`` and ``exc`` with its traceback, as text: a record that kept the traceback itself
+    (``exc_info``; e.g. a handler that buffers records) would keep its frames, and they the channel
+    and the queries in it (see :class:`HotDecider`)."""
+    log.error("%s\n%s", message, "".join(traceback.format_exception(exc)).rstrip())
+
+
+DROP_MAX = 1 << 16  # queries taken out of an undeclared channel at most (it holds far fewer)
+
+
+def _drop_queued(queryable: Any) -> int:
+    """Take the queries still queued in an undeclared queryable's channel and drop them, so that each
+    ends now (its client's empty reply set) instead of at its timeout; best effort (a broken channel
+    may refuse): how many."""
+    n = 0
+    try:
+        try_recv = queryable.handler.try_recv
+        while n < DROP_MAX and try_recv() is not None:  # the query is dropped at once: its final reply goes
+            n += 1
+    except BaseException:  # noqa: BLE001 - closed (the usual end here) or broken: what is left goes with it
+        pass
+    if n:
+        log.warning("hot filter thread: %d queries left in the old channel ended unanswered", n)
+    return n
+
+
 def serve_hot(queryable: Any, handle: Callable[[Any], None], spin_s: float) -> BaseException | None:
     """Hand every query of ``queryable`` (a FIFO-channel one) to ``handle``, in arrival order,
     busy-polling for up to ``spin_s`` after each before blocking. Returns None once the queryable is
@@ -76,12 +102,12 @@ def serve_hot(queryable: Any, handle: Callable[[Any], None], spin_s: float) -> B
         except BaseException as exc:  # noqa: BLE001 - zenoh.ZError, whose closed case is the normal end
             if channel_closed(exc):
                 return None
-            log.error("hot filter thread: receiving a query failed", exc_info=exc)
+            _log_error("hot filter thread: receiving a query failed", exc)
             return exc
         try:
             handle(query)
-        except Exception:  # noqa: BLE001 - the handlers catch their own; this is the last guard
-            log.exception("hot filter thread: a query's handler failed")
+        except Exception as exc:  # noqa: BLE001 - the handlers catch their own; this is the last guard
+            _log_error("hot filter thread: a query's handler failed", exc)
         # dropped now, not at the next query: Zenoh sends the query's final reply (the client's get
         # returns) only once the last reference to it is gone
         del query
@@ -90,15 +116,23 @@ def serve_hot(queryable: Any, handle: Callable[[Any], None], spin_s: float) -> B
 class HotDecider:
     """The deciding thread's loop under supervision (the ``rta-decide`` thread's target: :meth:`run`).
 
-    ``redeclare(old)`` undeclares the ``old`` queryable and declares a new FIFO one (None: the
-    transport is closing); ``closing()`` says whether the transport is closing (a closed channel is
-    then the normal end); ``give_up(error)`` is called once, on this thread, when the restarts are
-    spent (or a new queryable cannot be declared). :meth:`describe` is the status' view.
+    ``queryable`` is the first FIFO queryable; ``redeclare(old)`` undeclares the ``old`` one and
+    declares a new one (None: the transport is closing); ``closing()`` says whether the transport
+    is closing (a closed channel is then the normal end); ``give_up(error)`` is called once, on this
+    thread, when the restarts are spent (or a new queryable cannot be declared): it undeclares the
+    queryable. :meth:`describe` is the status' view.
+
+    No queryable is kept past its restart: the queries left in its channel end (Zenoh's final reply,
+    no answer: the client's empty reply set at once) only once they and the channel are dropped,
+    so the first one is not a thread argument (``Thread`` holds those until the thread ends), the
+    queries still queued are taken out and dropped, and no traceback is kept (its frames hold the
+    channel: the error keeps none, and the log records get it as text).
     """
 
-    def __init__(self, redeclare: Callable[[Any], Any], handle: Callable[[Any], None], spin_s: float, *,
+    def __init__(self, queryable: Any, redeclare: Callable[[Any], Any], handle: Callable[[Any], None], spin_s: float, *,
                  closing: Callable[[], bool], give_up: Callable[[BaseException], None],
                  restarts: int = RESTARTS, window_s: float = RESTART_WINDOW_S, clock: Callable[[], float] = time.monotonic):
+        self._first = queryable
         self.redeclare, self.handle, self.spin_s = redeclare, handle, float(spin_s)
         self.closing, self.give_up = closing, give_up
         self.max_restarts, self.window_s, self.clock = int(restarts), float(window_s), clock
@@ -108,32 +142,44 @@ class HotDecider:
         self.last_error: str | None = None
         self.healthy = True
 
-    def run(self, queryable: Any) -> None:
-        while True:
-            try:
-                error = serve_hot(queryable, self.handle, self.spin_s)
-            except BaseException as exc:  # noqa: BLE001 - what serve_hot let through (a handler's panic)
-                # its traceback's frames hold the query: Zenoh sends the query's final reply (the
-                # client's get returns) only once the query is dropped, and a log record keeps them
-                traceback.clear_frames(exc.__traceback__)
-                log.error("hot filter thread: ended by an exception", exc_info=exc)
-                error = exc
-            if self.closing():
-                return
-            if error is None:  # closed, but not by us: no query would be received again
-                error = RuntimeError("the filter queryable's channel closed while the service was running")
-                log.error("hot filter thread: %s", error)
-            if not self._may_restart(error):
-                return self._fail(error, f"{self.max_restarts} restarts within {self.window_s:g} s are spent")
-            log.warning("hot filter thread: restarting with a new queryable (restart %d, %d within %g s allowed)",
-                        self.restarts, self.max_restarts, self.window_s)
-            try:
-                queryable = self.redeclare(queryable)
-            except BaseException as exc:  # noqa: BLE001 - the session cannot declare: nothing to restart on
-                log.error("hot filter thread: declaring a new queryable failed", exc_info=exc)
-                return self._fail(exc, "no new queryable could be declared")
-            if queryable is None:  # the transport began closing meanwhile
-                return
+    def run(self) -> None:
+        queryable, self._first = self._first, None
+        while queryable is not None:
+            error = self._serve(queryable)
+            queryable = None if self.closing() else self._restart(queryable, error)
+
+    def _serve(self, queryable: Any) -> BaseException | None:
+        """:func:`serve_hot` until it ends: None (its channel closed) or the error, without traceback
+        (its frames held the channel, and a panic's query; kept in our frame, a cycle until the GC)."""
+        try:
+            error = serve_hot(queryable, self.handle, self.spin_s)
+        except BaseException as exc:  # noqa: BLE001 - what serve_hot let through (a handler's panic)
+            _log_error("hot filter thread: ended by an exception", exc)
+            error = exc
+        if error is not None:
+            traceback.clear_frames(error.__traceback__)
+            error = error.with_traceback(None)
+        return error
+
+    def _restart(self, queryable: Any, error: BaseException | None) -> Any:
+        """The queryable to go on with, the old one's queued queries dropped; None: given up or closing."""
+        if error is None:  # closed, but not by us: no query would be received again
+            error = RuntimeError("the filter queryable's channel closed while the service was running")
+            log.error("hot filter thread: %s", error)
+        if not self._may_restart(error):
+            self._fail(error, f"{self.max_restarts} restarts within {self.window_s:g} s are spent")
+            _drop_queued(queryable)  # undeclared by give_up
+            return None
+        log.warning("hot filter thread: restarting with a new queryable (restart %d, %d within %g s allowed)",
+                    self.restarts, self.max_restarts, self.window_s)
+        try:
+            new = self.redeclare(queryable)
+        except BaseException as exc:  # noqa: BLE001 - the session cannot declare: nothing to restart on
+            _log_error("hot filter thread: declaring a new queryable failed", exc)
+            self._fail(exc.with_traceback(None), "no new queryable could be declared")
+            new = None
+        _drop_queued(queryable)  # undeclared now: nothing more comes into it
+        return new  # None also when the transport began closing meanwhile
 
     def _may_restart(self, error: BaseException) -> bool:
         now = self.clock()

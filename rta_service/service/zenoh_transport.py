@@ -303,9 +303,9 @@ class ZenohTransport:
             return (s.declare_queryable(self.keys.filter(ANY_AGENT), self._on_filter),
                     s.declare_queryable(self.keys.team_filter, self._on_team_filter))
         self._hot_queryable = queryable = self._declare_hot(s)
-        self._hot = HotDecider(self._redeclare_hot, self._on_any_filter, self.spin_s,
+        self._hot = HotDecider(queryable, self._redeclare_hot, self._on_any_filter, self.spin_s,
                                closing=lambda: self._hot_closing, give_up=self._give_up_deciding)
-        hot = threading.Thread(target=self._hot.run, args=(queryable,), name="rta-decide", daemon=True)
+        hot = threading.Thread(target=self._hot.run, name="rta-decide", daemon=True)
         hot.start()
         self._stack.callback(hot.join, 5.0)  # once the queryable is undeclared (its channel closes: the thread returns)
         self._stack.callback(self._undeclare_hot)  # whichever queryable the thread has now
