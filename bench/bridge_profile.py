@@ -113,10 +113,9 @@ def _warm_spin_offboard_loop(lead: float):
     """Experiment: Bridge._offboard_loop that, ``lead`` s before the next setpoint is expected (the last
     one's arrival + the mean of the last intervals), runs the decision's pure steps on the last setpoint
     (parse, desired acceleration, the desired's JSON) and then busy-polls its socket up to 2 leads."""
-    from rta_mavlink import commands as C
     from rta_mavlink import setpoints as S
 
-    def loop(self):  # Bridge._offboard_loop's dispatch, every branch of it (keep them in step), plus the warm-up
+    def loop(self):  # Bridge._offboard_loop with the warm-up; each message goes through Bridge._dispatch
         next_tick = time.monotonic() + self.period
         last_at, interval, warm_at, last_raw = None, None, None, None
         while not self._stop.is_set():
@@ -142,19 +141,16 @@ def _warm_spin_offboard_loop(lead: float):
                 until = next_tick if warm_at is None else min(next_tick, warm_at)
                 msg = self.offboard.recv(max(0.0, until - time.monotonic()))
             if msg is not None:
-                if self.options.filter_setpoints and msg.get_type() in S.FILTERED_TYPES:
+                setpoint = self.options.filter_setpoints and msg.get_type() in S.FILTERED_TYPES
+                if setpoint:
                     t = time.monotonic()
                     if last_at is not None:
                         d = t - last_at
                         interval = d if interval is None else 0.9 * interval + 0.1 * d
                     last_at, last_raw = t, msg
-                    self._on_setpoint(msg, clock())
-                    if interval is not None and 4 * lead < interval < 1.0:
-                        warm_at = last_at + interval - lead
-                elif self.options.filter_setpoints and C.policed(msg.get_type()):
-                    self._on_command(msg)  # policed commands are checked here too, never forwarded unchecked
-                elif self.autopilot.forward(msg):
-                    self.counters.forwarded["offboard->autopilot"] += 1
+                self._dispatch(msg)  # the bridge's own dispatch: setpoints decided, policed commands checked
+                if setpoint and interval is not None and 4 * lead < interval < 1.0:
+                    warm_at = last_at + interval - lead
             now = time.monotonic()
             if now >= next_tick:
                 self._tick(now)

@@ -214,16 +214,21 @@ class Bridge:
         while not self._stop.is_set():
             msg = self.offboard.recv(max(0.0, next_tick - time.monotonic()))
             if msg is not None:
-                if self.options.filter_setpoints and msg.get_type() in S.FILTERED_TYPES:
-                    self._on_setpoint(msg, time.perf_counter())
-                elif self.options.filter_setpoints and C.policed(msg.get_type()):
-                    self._on_command(msg)
-                elif self.autopilot.forward(msg):
-                    self.counters.forwarded["offboard->autopilot"] += 1
+                self._dispatch(msg)
             now = time.monotonic()
             if now >= next_tick:
                 self._tick(now)
                 next_tick = now + self.period
+
+    def _dispatch(self, msg) -> None:
+        """One offboard message: a filtered setpoint is decided, a policed command checked, any other
+        forwarded (the one place this rule lives: bench/bridge_profile.py's experiment calls it too)."""
+        if self.options.filter_setpoints and msg.get_type() in S.FILTERED_TYPES:
+            self._on_setpoint(msg, time.perf_counter())
+        elif self.options.filter_setpoints and C.policed(msg.get_type()):
+            self._on_command(msg)
+        elif self.autopilot.forward(msg):
+            self.counters.forwarded["offboard->autopilot"] += 1
 
     def _on_setpoint(self, msg, t_in: float):
         self.counters.setpoints += 1
