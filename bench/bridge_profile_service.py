@@ -107,8 +107,8 @@ class _Dummy:
         pass
 
 
-class _ExpressSafe:
-    """A session proxy (experiment only): every ``.../safe`` publisher is declared ``express``."""
+class _SessionProxy:
+    """A Zenoh session seen through an experiment: everything not overridden is the session's own."""
 
     def __init__(self, session):
         self._s = session
@@ -123,28 +123,23 @@ class _ExpressSafe:
     def __exit__(self, *exc):
         return self._s.__exit__(*exc)
 
+
+class _ExpressSafe(_SessionProxy):
+    """A session proxy (experiment only): every ``.../safe`` publisher is declared ``express``."""
+
     def declare_publisher(self, key, **kw):
         if str(key).endswith("/safe"):
             kw["express"] = True
         return self._s.declare_publisher(key, **kw)
 
 
-class _HotSession:
+class _HotSession(_SessionProxy):
     """A session proxy (experiment only): the state and desired subscribers become one FIFO-channel
     subscriber on ``rta/<svc>/*/*`` (remote origin) drained by a thread that busy-polls ``spin_s``."""
 
     def __init__(self, session, spin_s):
-        self._s, self._spin_s, self._handlers, self._sub = session, spin_s, {}, None
-
-    def __getattr__(self, name):
-        return getattr(self._s, name)
-
-    def __enter__(self):
-        self._s.__enter__()
-        return self
-
-    def __exit__(self, *exc):
-        return self._s.__exit__(*exc)
+        super().__init__(session)
+        self._spin_s, self._handlers, self._sub = spin_s, {}, None
 
     def declare_subscriber(self, key, handler=None, **kw):
         if not isinstance(handler, _Marker):

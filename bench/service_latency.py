@@ -645,14 +645,7 @@ def main() -> int:
     finally:
         for cl in clients:
             cl.close()
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(procs)
         for f in (main_cfg, many_cfg):
             os.unlink(f)
     print(json.dumps(out, indent=2))
